@@ -1,0 +1,1 @@
+"""The bodies of the `lptpipe` commands, one module each (assembled in lptpipe/cli.py)."""

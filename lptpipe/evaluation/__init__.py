@@ -1,0 +1,1 @@
+"""Panoptic segmentation and tracking metrics, as the official devkit computes them."""

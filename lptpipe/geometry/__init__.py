@@ -1,0 +1,1 @@
+"""Poses, spherical projection and KNN back-projection: pure functions over arrays."""

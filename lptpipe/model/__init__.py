@@ -1,0 +1,1 @@
+"""The EfficientLPT network in plain PyTorch."""

@@ -1,0 +1,1 @@
+"""The stage runner: DAG, fingerprints, manifests, locks, executors."""

@@ -1,0 +1,1 @@
+"""Challenge submission writer and validator."""

@@ -1,0 +1,1 @@
+"""The sequence-level track-ID propagator."""
