@@ -1,0 +1,89 @@
+"""One lock per scene work dir, so two lptpipe runs never write the same scene.
+
+fcntl.flock on <scene>/lptpipe.lock, non-blocking: the second run fails that scene at once, naming
+the holder. The kernel drops a flock when its process dies, however it dies, so a killed run never
+leaves a scene locked. The holder writes its pid and start time into the file for that message and
+empties it on release; the file itself stays (unlinking a flock file lets two processes lock two
+different inodes).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import socket
+from pathlib import Path
+from typing import Any
+
+from lptpipe.pipeline.errors import SceneLockedError
+from lptpipe.pipeline.manifest import utc_now
+
+LOCK_NAME = "lptpipe.lock"
+
+
+def _read_holder(path: Path) -> dict[str, Any] | None:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+class SceneLock:
+    """`with SceneLock(scene_dir, scene):` holds the scene's lock or raises SceneLockedError."""
+
+    def __init__(self, scene_dir: Path, scene: str) -> None:
+        self.path = scene_dir / LOCK_NAME
+        self.scene = scene
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            holder = _read_holder(self.path) or {}
+            pid = holder.get("pid", "unknown")
+            started = holder.get("started", "unknown")
+            raise SceneLockedError(
+                f"scene {self.scene} is being processed by another lptpipe run (pid {pid}, started {started}); "
+                f"lock file {self.path}"
+            ) from None
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "started": utc_now()}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            os.ftruncate(self._fd, 0)
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> SceneLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def live_lock_holder(scene_dir: Path) -> dict[str, Any] | None:
+    """Who holds the scene's lock, as far as the lock file says: its {pid, host, started} if that
+    process is alive on this host, else None. Does not take the lock, so it never gets in a run's way."""
+    holder = _read_holder(scene_dir / LOCK_NAME)
+    if not holder or holder.get("host") != socket.gethostname() or not isinstance(holder.get("pid"), int):
+        return None
+    try:
+        os.kill(holder["pid"], 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        return holder
+    return holder

@@ -1,0 +1,106 @@
+"""The per-scene manifest, <work>/<scene>/manifest.json: what each stage last did for that scene.
+
+A stage's entry has one of three statuses:
+  running  the stage started and has not finished (a run killed mid-stage leaves this): not done;
+  done     its output file was renamed into place for `fingerprint`;
+  failed   it raised, or could not be planned; `error` and `traceback` say why.
+A stage that never ran has no entry. "Stale" is not stored: it is a done entry whose fingerprint
+differs from the one the current stages, parameters and inputs give (see status.py).
+The file is rewritten whole through a temporary file and os.replace, so it is never half written.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from lptpipe.pipeline.atomic import atomic_write_text
+from lptpipe.pipeline.errors import WorkFileError
+
+MANIFEST_NAME = "manifest.json"
+MANIFEST_TEMP_NAME = "manifest.json.tmp"
+MANIFEST_FORMAT = 1
+
+STATUS_RUNNING = "running"
+STATUS_DONE = "done"
+STATUS_FAILED = "failed"
+STATUSES = (STATUS_RUNNING, STATUS_DONE, STATUS_FAILED)
+
+
+def utc_now() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+@dataclass
+class StageRecord:
+    status: str
+    fingerprint: str | None
+    version: str
+    params: dict[str, Any]
+    upstream: dict[str, str]  # upstream stage -> the fingerprint it had
+    inputs_digest: str | None
+    started: str  # ISO 8601, UTC
+    output: str  # file name inside the scene dir
+    pid: int
+    duration_s: float | None = None
+    rows: int | None = None
+    error: str | None = None
+    traceback: str | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: Any, path: Path, stage: str) -> StageRecord:
+        if not isinstance(data, dict):
+            raise WorkFileError(path, f"entry of stage {stage!r} is not an object")
+        try:
+            record = cls(**data)
+        except TypeError as e:
+            raise WorkFileError(path, f"entry of stage {stage!r} does not fit this lptpipe version ({e})") from None
+        if record.status not in STATUSES:
+            raise WorkFileError(path, f"stage {stage!r} has unknown status {record.status!r}")
+        return record
+
+
+@dataclass
+class SceneManifest:
+    path: Path
+    scene: str
+    stages: dict[str, StageRecord] = field(default_factory=dict)
+
+    @classmethod
+    def load(cls, scene_dir: Path, scene: str) -> SceneManifest:
+        """The scene's manifest, or an empty one if the scene never ran."""
+        path = scene_dir / MANIFEST_NAME
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return cls(path, scene)
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise WorkFileError(path, f"not valid JSON ({e}); delete it to rerun the scene from scratch") from None
+        if not isinstance(data, dict) or data.get("format") != MANIFEST_FORMAT or not isinstance(
+            data.get("stages"), dict
+        ):
+            raise WorkFileError(path, f"not an lptpipe scene manifest of format {MANIFEST_FORMAT}")
+        if data.get("scene") != scene:
+            raise WorkFileError(path, f"belongs to scene {data.get('scene')!r}, not {scene!r}")
+        stages = {name: StageRecord.from_json(entry, path, name) for name, entry in data["stages"].items()}
+        return cls(path, scene, stages)
+
+    def save(self) -> None:
+        data = {
+            "format": MANIFEST_FORMAT,
+            "scene": self.scene,
+            "stages": {name: record.to_json() for name, record in self.stages.items()},
+        }
+        atomic_write_text(self.path, json.dumps(data, indent=2) + "\n", tmp=self.path.with_name(MANIFEST_TEMP_NAME))
+
+    def get(self, stage: str) -> StageRecord | None:
+        return self.stages.get(stage)

@@ -1,0 +1,228 @@
+"""Stage outputs as Parquet: one row group per triplet (or keyframe), written and read one at a time.
+
+Same rows give byte-identical files: the writer options are fixed here (zstd at a fixed level,
+dictionary encoding, statistics, format 2.6), Parquet stores no timestamps, and the only metadata
+is the Arrow schema and pyarrow's `created_by` string, so files are identical for a given pyarrow.
+Schemas are strict in both directions: a writer refuses arrays of another dtype rather than cast them
+silently, and a reader refuses a file whose columns or types differ from what it expects.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from lptpipe.pipeline.errors import SchemaMismatchError, WorkFileError
+
+WRITE_OPTIONS: dict[str, Any] = {
+    "version": "2.6",
+    "compression": "zstd",
+    "compression_level": 3,
+    "use_dictionary": True,
+    "write_statistics": True,
+    "data_page_version": "1.0",
+    "store_schema": True,
+}
+
+Columns = Mapping[str, Any] | pa.Table | pa.RecordBatch
+
+
+def column_array(values: Any, field: pa.Field) -> pa.Array:
+    """A numpy array (1-D, or 2-D for a fixed_size_list column) as an Arrow array of exactly `field`'s type."""
+    if isinstance(values, pa.Array | pa.ChunkedArray):
+        if not values.type.equals(field.type):
+            raise TypeError(f"column {field.name!r}: got {values.type}, the schema says {field.type}")
+        return values
+    array = np.asarray(values)
+    target = field.type
+    if pa.types.is_fixed_size_list(target):
+        width = target.list_size
+        if array.ndim != 2 or array.shape[1] != width:
+            raise TypeError(f"column {field.name!r}: expected an (N, {width}) array, got shape {array.shape}")
+        flat = column_array(np.ascontiguousarray(array).reshape(-1), pa.field(field.name, target.value_type))
+        return pa.FixedSizeListArray.from_arrays(flat, width)
+    if array.ndim != 1:
+        raise TypeError(f"column {field.name!r}: expected a 1-D array, got shape {array.shape}")
+    if array.dtype.kind in "biuf":
+        found = pa.from_numpy_dtype(array.dtype)
+        if not found.equals(target):
+            raise TypeError(f"column {field.name!r}: got {array.dtype} ({found}), the schema says {target}")
+        return pa.array(array, type=target)
+    return pa.array(array.tolist(), type=target)
+
+
+def table_from_columns(columns: Columns, schema: pa.Schema) -> pa.Table:
+    """`columns` (name -> array, or an Arrow table/batch) as a table of exactly `schema`."""
+    if isinstance(columns, pa.RecordBatch):
+        columns = pa.Table.from_batches([columns])
+    if isinstance(columns, pa.Table):
+        problems = schema_problems(columns.schema, schema)
+        if problems:
+            raise TypeError("; ".join(problems))
+        return pa.Table.from_arrays(columns.columns, schema=schema)
+    names = set(columns)
+    missing = [f.name for f in schema if f.name not in names]
+    extra = sorted(names - set(schema.names))
+    if missing or extra:
+        raise TypeError(f"columns do not match the schema: missing {missing}, unexpected {extra}")
+    arrays = [column_array(columns[f.name], f) for f in schema]
+    lengths = {len(a) for a in arrays}
+    if len(lengths) > 1:
+        raise TypeError(f"columns have different lengths: {dict(zip(schema.names, map(len, arrays), strict=True))}")
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def schema_problems(found: pa.Schema, expected: pa.Schema) -> list[str]:
+    problems = []
+    found_types = {f.name: f.type for f in found}
+    for f in expected:
+        if f.name not in found_types:
+            problems.append(f"column {f.name!r} is missing (expected {f.type})")
+        elif not found_types[f.name].equals(f.type):
+            problems.append(f"column {f.name!r} has type {found_types[f.name]}, expected {f.type}")
+    extra = [name for name in found.names if name not in expected.names]
+    problems += [f"unexpected column {name!r} ({found_types[name]})" for name in extra]
+    if not problems and found.names != expected.names:
+        problems.append(f"columns are in order {found.names}, expected {expected.names}")
+    return problems
+
+
+def check_schema(path: str | Path, found: pa.Schema, expected: pa.Schema) -> None:
+    problems = schema_problems(found, expected)
+    if problems:
+        raise SchemaMismatchError(path, "schema mismatch: " + "; ".join(problems))
+
+
+class RowGroupWriter:
+    """Streams a stage's output: every write() appends exactly one row group (possibly empty).
+
+    with RowGroupWriter(ctx.output, SCHEMA) as out:
+        for triplet in ...:
+            out.write({"x": xs, "label": labels})
+    """
+
+    def __init__(self, path: str | Path, schema: pa.Schema) -> None:
+        self.path = Path(path)
+        self.schema = schema
+        self.row_groups = 0
+        self.rows = 0
+        self._writer: pq.ParquetWriter | None = pq.ParquetWriter(self.path, schema, **WRITE_OPTIONS)
+
+    def write(self, columns: Columns) -> None:
+        if self._writer is None:
+            raise ValueError(f"{self.path}: writer is closed")
+        try:
+            table = table_from_columns(columns, self.schema)
+        except TypeError as e:
+            raise TypeError(f"{self.path}: row group {self.row_groups}: {e}") from None
+        # row_group_size = the whole table, so one write is one row group, whatever its length.
+        self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
+        self.row_groups += 1
+        self.rows += table.num_rows
+
+    def close(self) -> None:
+        if self._writer is None:
+            return
+        writer, self._writer = self._writer, None
+        writer.close()
+        written = pq.ParquetFile(self.path).metadata.num_row_groups
+        if written != self.row_groups:
+            raise WorkFileError(self.path, f"{self.row_groups} writes became {written} row groups; "
+                                           "a row group is too large for this pyarrow")
+
+    def __enter__(self) -> RowGroupWriter:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None, tb: TracebackType | None) -> None:
+        if kind is None:
+            self.close()
+        elif self._writer is not None:
+            # Failing anyway: close the file handle; the runner deletes the temporary file.
+            self._writer.close()
+            self._writer = None
+
+
+def _open(path: Path) -> pq.ParquetFile:
+    try:
+        return pq.ParquetFile(path)
+    except FileNotFoundError:
+        raise WorkFileError(path, "not found") from None
+    except (pa.ArrowException, OSError) as e:
+        raise WorkFileError(path, f"not a readable Parquet file ({e})") from None
+
+
+class RowGroupReader:
+    """Reads a stage output after checking its schema; row group i is triplet (or keyframe) i."""
+
+    def __init__(self, path: str | Path, schema: pa.Schema) -> None:
+        self.path = Path(path)
+        self.schema = schema
+        self._file = _open(self.path)
+        check_schema(self.path, self._file.schema_arrow, schema)
+
+    @property
+    def num_row_groups(self) -> int:
+        return self._file.metadata.num_row_groups
+
+    @property
+    def num_rows(self) -> int:
+        return self._file.metadata.num_rows
+
+    def row_group_rows(self, index: int) -> int:
+        self._check_index(index)
+        return self._file.metadata.row_group(index).num_rows
+
+    def read_row_group(self, index: int, columns: Sequence[str] | None = None) -> pa.Table:
+        self._check_index(index)
+        self._check_columns(columns)
+        return self._file.read_row_group(index, columns=list(columns) if columns is not None else None)
+
+    def iter_row_groups(self, columns: Sequence[str] | None = None) -> Iterator[pa.Table]:
+        """One row group at a time, in order: memory stays bounded by the largest row group."""
+        for index in range(self.num_row_groups):
+            yield self.read_row_group(index, columns)
+
+    def __iter__(self) -> Iterator[pa.Table]:
+        return self.iter_row_groups()
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> RowGroupReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _check_index(self, index: int) -> None:
+        if not 0 <= index < self.num_row_groups:
+            raise WorkFileError(self.path, f"row group {index} does not exist ({self.num_row_groups} row groups)")
+
+    def _check_columns(self, columns: Sequence[str] | None) -> None:
+        unknown = [c for c in columns or () if c not in self.schema.names]
+        if unknown:
+            raise ValueError(f"{self.path}: no column {unknown[0]!r}; columns are {self.schema.names}")
+
+
+def parquet_row_count(path: str | Path) -> int:
+    """Rows in a Parquet file, from its footer (reads no data)."""
+    return _open(Path(path)).metadata.num_rows
+
+
+def parquet_row_groups(path: str | Path) -> int:
+    return _open(Path(path)).metadata.num_row_groups
+
+
+def column_numpy(table: pa.Table, name: str) -> np.ndarray:
+    """A column as numpy: 1-D for a primitive column, (N, k) for a fixed_size_list<k> column."""
+    column = table.column(name).combine_chunks()
+    if pa.types.is_fixed_size_list(column.type):
+        width = column.type.list_size
+        return column.flatten().to_numpy(zero_copy_only=False).reshape(-1, width)
+    return column.to_numpy(zero_copy_only=False)

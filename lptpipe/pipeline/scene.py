@@ -1,0 +1,229 @@
+"""Running the planned stages of one scene in the current process, under the scene's lock.
+
+The order of writes makes every kill point safe:
+  1. manifest entry -> running (fingerprint of this attempt); the old output, if any, stays;
+  2. the stage writes <stage>.parquet.tmp;
+  3. the runner fsyncs it and renames it to <stage>.parquet;
+  4. manifest entry -> done (rows, duration).
+Killed before 4, the entry says running, so the next run reruns the stage whatever the output
+file holds; killed during 2, the next run deletes the stray .tmp first. Downstream outputs stay
+valid or not by their own fingerprints, which chain their upstream ones.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from lptpipe.errors import ConfigError, LptpipeError
+from lptpipe.pipeline.atomic import commit_file
+from lptpipe.pipeline.errors import SceneLockedError, StageOutputError, describe_error
+from lptpipe.pipeline.graph import Selection, StageGraph
+from lptpipe.pipeline.lock import SceneLock
+from lptpipe.pipeline.manifest import (
+    MANIFEST_TEMP_NAME,
+    STATUS_DONE,
+    STATUS_FAILED,
+    STATUS_RUNNING,
+    SceneManifest,
+    StageRecord,
+    utc_now,
+)
+from lptpipe.pipeline.parquet_io import parquet_row_count
+from lptpipe.pipeline.plan import ScenePlan, StagePlan
+from lptpipe.pipeline.progress import quiet_progress
+from lptpipe.pipeline.result import BLOCKED, FAILED, RAN, SKIPPED, SceneResult, StageOutcome
+from lptpipe.pipeline.stage import ProgressFn, Stage, StageContext, output_file_name
+
+TEMP_SUFFIXES = (".parquet.tmp",)
+
+
+def check_scene_name(scene: str) -> None:
+    if not isinstance(scene, str) or not scene or scene in (".", "..") or "/" in scene or "\\" in scene or \
+            scene.startswith("."):
+        raise ConfigError(f"scene name {scene!r} cannot name a work directory")
+
+
+def remove_stray_temps(scene_dir: Path) -> list[Path]:
+    """Temporary files of runs that were killed (only called while holding the scene's lock)."""
+    removed = []
+    for path in scene_dir.iterdir():
+        if path.name == MANIFEST_TEMP_NAME or path.name.endswith(TEMP_SUFFIXES):
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
+
+
+def is_up_to_date(record: StageRecord | None, plan: StagePlan, scene_dir: Path, stage: Stage) -> bool:
+    return (
+        record is not None
+        and record.status == STATUS_DONE
+        and record.fingerprint == plan.fingerprint
+        and record.output == stage.output_name
+        and (scene_dir / stage.output_name).is_file()
+    )
+
+
+def upstream_not_ready(stage: Stage, plan: ScenePlan, manifest: SceneManifest) -> str | None:
+    """For only_stage: why the stage cannot run on what is on disk, or None if its upstream is ready."""
+    for up in stage.upstream:
+        up_plan = plan[up]
+        record = manifest.get(up)
+        if up_plan.fingerprint is None:
+            return f"upstream stage {up!r} cannot be planned: {up_plan.error or 'its own upstream failed'}"
+        if record is None:
+            state = "never ran"
+        elif record.status != STATUS_DONE:
+            state = f"is {record.status}"
+        elif not (manifest.path.parent / output_file_name(up)).is_file():
+            state = "has lost its output file"
+        elif record.fingerprint != up_plan.fingerprint:
+            state = "is stale (its parameters, code or inputs changed)"
+        else:
+            continue
+        return f"cannot run only {stage.name!r}: upstream stage {up!r} {state}; run it first (or use from_stage)"
+    return None
+
+
+def _record(stage: Stage, plan: StagePlan, status: str) -> StageRecord:
+    return StageRecord(
+        status=status,
+        fingerprint=plan.fingerprint,
+        version=stage.version,
+        params=plan.params,
+        upstream=plan.upstream,
+        inputs_digest=plan.inputs_digest,
+        started=utc_now(),
+        output=stage.output_name,
+        pid=os.getpid(),
+    )
+
+
+def run_stage(
+    stage: Stage,
+    plan: StagePlan,
+    manifest: SceneManifest,
+    scene: str,
+    resources: Any,
+    progress: ProgressFn,
+) -> StageOutcome:
+    """Run one stage and move its output into place; a stage that raises is recorded as failed."""
+    scene_dir = manifest.path.parent
+    record = _record(stage, plan, STATUS_RUNNING)
+    manifest.stages[stage.name] = record
+    manifest.save()
+    tmp = scene_dir / stage.temp_name
+    final = scene_dir / stage.output_name
+    tmp.unlink(missing_ok=True)
+    upstream = {up: scene_dir / output_file_name(up) for up in stage.upstream}
+    ctx = StageContext(scene, scene_dir, dict(plan.params), upstream, plan.raw_inputs, tmp, resources, progress)
+    start = time.monotonic()
+    try:
+        stage.run(ctx)
+        if not tmp.is_file():
+            raise StageOutputError(f"stage {stage.name!r} returned without writing its output {tmp.name}")
+        rows = parquet_row_count(tmp)
+        commit_file(tmp, final)
+    except Exception as e:
+        tmp.unlink(missing_ok=True)
+        record.status = STATUS_FAILED
+        record.duration_s = round(time.monotonic() - start, 6)
+        record.error = describe_error(e)
+        record.traceback = traceback.format_exc()
+        record.notes = list(ctx.notes)
+        manifest.save()
+        # lptpipe's own errors say all in their message; for anything else point at the traceback.
+        return StageOutcome(stage.name, FAILED, record.error, duration_s=record.duration_s,
+                            notes=tuple(ctx.notes), has_traceback=not isinstance(e, LptpipeError))
+    except BaseException:
+        # KeyboardInterrupt, SystemExit: the entry stays "running", so the next run redoes the stage.
+        tmp.unlink(missing_ok=True)
+        raise
+    record.status = STATUS_DONE
+    record.duration_s = round(time.monotonic() - start, 6)
+    record.rows = rows
+    record.notes = list(ctx.notes)
+    manifest.save()
+    return StageOutcome(stage.name, RAN, rows=rows, duration_s=record.duration_s, notes=tuple(ctx.notes))
+
+
+def _planning_failure(stage: Stage, plan: StagePlan, manifest: SceneManifest) -> StageOutcome:
+    record = _record(stage, plan, STATUS_FAILED)
+    record.error = plan.error
+    record.traceback = plan.traceback
+    record.duration_s = 0.0
+    manifest.stages[stage.name] = record
+    manifest.save()
+    return StageOutcome(stage.name, FAILED, plan.error, has_traceback=plan.traceback is not None)
+
+
+def _run_stages(
+    graph: StageGraph,
+    plan: ScenePlan,
+    manifest: SceneManifest,
+    selection: Selection,
+    resources: Any,
+    progress: ProgressFn,
+    outcomes: list[StageOutcome],
+) -> None:
+    scene_dir = manifest.path.parent
+    root_cause: dict[str, str] = {}  # stage that did not succeed in this run -> the failed stage behind it
+    for stage in graph.stages:
+        if stage.name not in selection.considered:
+            continue
+        stage_plan = plan[stage.name]
+        failed_up = [up for up in stage.upstream if up in root_cause]
+        if failed_up:
+            cause = root_cause[failed_up[0]]
+            root_cause[stage.name] = cause
+            outcomes.append(StageOutcome(stage.name, BLOCKED, f"upstream stage {cause!r} failed", cause=cause))
+            continue
+        if stage_plan.error is not None:
+            root_cause[stage.name] = stage.name
+            outcomes.append(_planning_failure(stage, stage_plan, manifest))
+            continue
+        if selection.only is not None:
+            reason = upstream_not_ready(stage, plan, manifest)
+            if reason is not None:
+                outcomes.append(StageOutcome(stage.name, BLOCKED, reason))
+                continue
+        if stage_plan.fingerprint is None:
+            # Its upstream could not be planned, but is outside the selection (cannot happen in a normal run).
+            outcomes.append(StageOutcome(stage.name, BLOCKED, f"upstream stage {stage_plan.blocked_by!r} failed"))
+            continue
+        if stage.name not in selection.forced and is_up_to_date(manifest.get(stage.name), stage_plan, scene_dir, stage):
+            outcomes.append(StageOutcome(stage.name, SKIPPED, rows=manifest.stages[stage.name].rows))
+            continue
+        outcome = run_stage(stage, stage_plan, manifest, plan.scene, resources, progress)
+        if outcome.status == FAILED:
+            root_cause[stage.name] = stage.name
+        outcomes.append(outcome)
+
+
+def run_scene(
+    graph: StageGraph,
+    plan: ScenePlan,
+    work_dir: Path,
+    selection: Selection,
+    resources: Any,
+    progress: ProgressFn = quiet_progress,
+) -> SceneResult:
+    """Run the selected stages of one planned scene; never raises for a failure of the scene itself."""
+    outcomes: list[StageOutcome] = []
+    try:
+        scene_dir = Path(work_dir) / plan.scene
+        scene_dir.mkdir(parents=True, exist_ok=True)
+        with SceneLock(scene_dir, plan.scene):
+            remove_stray_temps(scene_dir)
+            manifest = SceneManifest.load(scene_dir, plan.scene)
+            _run_stages(graph, plan, manifest, selection, resources, progress, outcomes)
+    except SceneLockedError as e:
+        return SceneResult(plan.scene, tuple(outcomes), error=str(e))
+    except Exception as e:
+        tb = None if isinstance(e, LptpipeError) else traceback.format_exc()
+        return SceneResult(plan.scene, tuple(outcomes), error=describe_error(e), traceback=tb)
+    return SceneResult(plan.scene, tuple(outcomes))
+

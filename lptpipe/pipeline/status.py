@@ -1,0 +1,183 @@
+"""The state of a work dir: scenes x stages, each done, stale, failed, missing, running or interrupted.
+
+    done         output present, entry done, and (if the stages and parameters are given) the
+                 fingerprint is the one the current stages, parameters and raw inputs give
+    stale        done, but for another fingerprint; `detail` says what changed
+    failed       the last attempt raised; `detail` is the error
+    missing      never ran, or its output file is gone
+    running      the entry says running and the scene's lock holder is alive: another run is on it
+    interrupted  the entry says running but nobody holds the scene: a run was killed there
+Without stages and parameters, staleness cannot be computed and done means "done when it ran".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from lptpipe.pipeline.fingerprint import DigestCache
+from lptpipe.pipeline.graph import StageGraph
+from lptpipe.pipeline.lock import live_lock_holder
+from lptpipe.pipeline.manifest import (
+    MANIFEST_NAME,
+    STATUS_DONE,
+    STATUS_FAILED,
+    STATUS_RUNNING,
+    SceneManifest,
+    StageRecord,
+)
+from lptpipe.pipeline.plan import StagePlan, plan_scene
+from lptpipe.pipeline.stage import Stage
+
+CELL_DONE = "done"
+CELL_STALE = "stale"
+CELL_FAILED = "failed"
+CELL_MISSING = "missing"
+CELL_RUNNING = "running"
+CELL_INTERRUPTED = "interrupted"
+CELL_STATES = (CELL_DONE, CELL_STALE, CELL_FAILED, CELL_MISSING, CELL_RUNNING, CELL_INTERRUPTED)
+
+
+@dataclass(frozen=True)
+class StatusCell:
+    state: str
+    detail: str | None = None
+
+
+@dataclass(frozen=True)
+class StatusTable:
+    work_dir: str
+    stages: tuple[str, ...]
+    scenes: tuple[str, ...]
+    cells: Mapping[tuple[str, str], StatusCell]  # (scene, stage) -> cell
+    checked_staleness: bool
+
+    def cell(self, scene: str, stage: str) -> StatusCell:
+        return self.cells[(scene, stage)]
+
+    def counts(self) -> dict[str, int]:
+        counts = dict.fromkeys(CELL_STATES, 0)
+        for cell in self.cells.values():
+            counts[cell.state] += 1
+        return counts
+
+    @property
+    def complete(self) -> bool:
+        """Every scene done in every stage (and current, if staleness was checked)."""
+        return all(c.state == CELL_DONE for c in self.cells.values())
+
+    def render(self) -> str:
+        return render_status(self)
+
+
+def stale_reason(record: StageRecord, stage: Stage, plan: StagePlan) -> str:
+    reasons = []
+    if record.version != stage.version:
+        reasons.append(f"code version {record.version} -> {stage.version}")
+    changed = sorted(k for k in set(record.params) | set(plan.params) if record.params.get(k) != plan.params.get(k))
+    if changed:
+        reasons.append("parameters " + ", ".join(
+            f"{k}: {record.params.get(k, '(none)')!r} -> {plan.params.get(k, '(none)')!r}" for k in changed))
+    upstream = [up for up in plan.upstream if record.upstream.get(up) != plan.upstream[up]]
+    if upstream:
+        reasons.append("upstream " + ", ".join(upstream) + " changed")
+    if record.inputs_digest != plan.inputs_digest:
+        reasons.append("raw inputs changed")
+    return "; ".join(reasons) or "fingerprint changed"
+
+
+def stage_cell(
+    record: StageRecord | None,
+    scene_dir: Path,
+    holder: dict[str, Any] | None,
+    stage: Stage | None,
+    plan: StagePlan | None,
+) -> StatusCell:
+    """The state of one stage of one scene; `stage` and `plan` (both or neither) enable the staleness check."""
+    if record is None:
+        return StatusCell(CELL_MISSING, "never ran")
+    if record.status == STATUS_RUNNING:
+        if holder is not None:
+            return StatusCell(CELL_RUNNING, f"pid {holder.get('pid')}, since {holder.get('started')}")
+        return StatusCell(CELL_INTERRUPTED, f"started {record.started} by pid {record.pid}, never finished")
+    if record.status == STATUS_FAILED:
+        return StatusCell(CELL_FAILED, record.error)
+    if record.status != STATUS_DONE:
+        raise ValueError(f"unknown status {record.status!r}")
+    if not (scene_dir / record.output).is_file():
+        return StatusCell(CELL_MISSING, f"output {record.output} was deleted")
+    if plan is not None and stage is not None:
+        if plan.fingerprint is None:
+            return StatusCell(CELL_STALE, f"cannot be fingerprinted now: {plan.error or 'upstream cannot'}")
+        if record.fingerprint != plan.fingerprint:
+            return StatusCell(CELL_STALE, stale_reason(record, stage, plan))
+    return StatusCell(CELL_DONE, f"{record.rows} rows")
+
+
+def _scenes_in(work_dir: Path) -> list[str]:
+    if not work_dir.is_dir():
+        return []
+    return sorted(p.name for p in work_dir.iterdir() if (p / MANIFEST_NAME).is_file())
+
+
+def work_status(
+    work_dir: str | Path,
+    scenes: Sequence[str] | None = None,
+    stages: Sequence[Stage] | None = None,
+    params: Mapping[str, Mapping[str, Any]] | None = None,
+    resources: Any = None,
+    digests: DigestCache | None = None,
+) -> StatusTable:
+    """The status of every scene (default: the scene dirs that have a manifest) and stage.
+
+    With `stages` and `params` (and the `resources` their inputs functions need), done entries are
+    checked against the current fingerprints, which reads and hashes every raw input once."""
+    work_dir = Path(work_dir)
+    scene_names = list(scenes) if scenes is not None else _scenes_in(work_dir)
+    graph = StageGraph(stages) if stages is not None else None
+    check = graph is not None and params is not None
+    digests = digests if digests is not None else DigestCache()
+    manifests = {s: SceneManifest.load(work_dir / s, s) for s in scene_names}
+    if graph is not None:
+        stage_names = graph.names
+    else:
+        stage_names = tuple(dict.fromkeys(name for m in manifests.values() for name in m.stages))
+    cells: dict[tuple[str, str], StatusCell] = {}
+    for scene in scene_names:
+        scene_dir = work_dir / scene
+        manifest = manifests[scene]
+        holder = live_lock_holder(scene_dir) if scene_dir.is_dir() else None
+        plan = plan_scene(graph, params, scene, resources, digests) if check else None
+        for name in stage_names:
+            stage = graph[name] if graph is not None else None
+            cells[(scene, name)] = stage_cell(manifest.get(name), scene_dir, holder, stage,
+                                              plan[name] if plan is not None else None)
+    return StatusTable(str(work_dir), stage_names, tuple(scene_names), cells, check)
+
+
+def render_status(table: StatusTable) -> str:
+    """A fixed-width grid of states, a count per state, then the details of what is not done."""
+    if not table.scenes:
+        return f"{table.work_dir}: no scenes"
+    header = ("scene", *table.stages)
+    rows = [(scene, *(table.cell(scene, stage).state for stage in table.stages)) for scene in table.scenes]
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in [header, *rows]]
+    counts = table.counts()
+    lines.append("")
+    lines.append(f"{len(table.scenes)} scene(s) x {len(table.stages)} stage(s): "
+                 + ", ".join(f"{counts[s]} {s}" for s in CELL_STATES if counts[s]))
+    if not table.checked_staleness:
+        lines.append("(staleness not checked: give the stages and parameters)")
+    details = [
+        f"  {scene}  {stage}: {cell.state}: {cell.detail}"
+        for scene in table.scenes
+        for stage in table.stages
+        if (cell := table.cell(scene, stage)).state not in (CELL_DONE, CELL_MISSING) and cell.detail
+    ]
+    if details:
+        lines.append("not done:")
+        lines.extend(details)
+    return "\n".join(lines)

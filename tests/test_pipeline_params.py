@@ -1,0 +1,83 @@
+"""Stage parameters: the real manifests/stages.toml defaults and typed --set overrides."""
+
+from __future__ import annotations
+
+import pytest
+
+from lptpipe.errors import ConfigError
+from lptpipe.pipeline.params import apply_overrides, load_stage_defaults, split_override
+
+
+def test_defaults_come_from_the_stages_manifest_with_their_types():
+    defaults = load_stage_defaults()
+    assert defaults["project"]["height"] == 32 and type(defaults["project"]["height"]) is int
+    assert defaults["project"]["fov_up_deg"] == pytest.approx(11.335)
+    assert type(defaults["backproject"]["cutoff"]) is float
+    assert defaults["infer"]["autocast"] is False
+    assert defaults["infer"]["backend"] == "oracle"
+    assert set(defaults) >= {"accumulate", "project", "infer", "backproject", "stitch"}
+
+
+def test_overrides_take_the_type_of_the_default_and_leave_defaults_alone():
+    defaults = load_stage_defaults()
+    params = apply_overrides(defaults, [
+        "project.width=1024", "backproject.cutoff=2", "infer.autocast=TRUE", "infer.backend=model",
+        "infer.seed=3", "infer.seed=4", "stitch.iou_threshold=5e-1",
+    ])
+    assert params["project"]["width"] == 1024 and type(params["project"]["width"]) is int
+    assert params["backproject"]["cutoff"] == 2.0 and type(params["backproject"]["cutoff"]) is float
+    assert params["infer"]["autocast"] is True
+    assert params["infer"]["backend"] == "model"
+    assert params["infer"]["seed"] == 4  # the later override wins
+    assert params["stitch"]["iou_threshold"] == 0.5
+    assert params["project"]["height"] == 32  # untouched
+    assert defaults["project"]["width"] == 2048 and defaults["infer"]["autocast"] is False
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("nostage.x=1", "unknown stage 'nostage'"),
+        ("project.depth=3", "unknown parameter 'project.depth'; project has: fov_down_deg, fov_up_deg, height"),
+        ("project.width=wide", "project.width='wide': expected an int"),
+        ("project.width=1.5", "project.width='1.5': expected an int"),
+        ("backproject.sigma=abc", "backproject.sigma='abc': expected a float"),
+        ("backproject.sigma=nan", "expected a finite float"),
+        ("infer.autocast=yes", "infer.autocast='yes': expected a bool (true or false)"),
+        ("infer.autocast", "expected stage.param=value"),
+        ("autocast=true", "expected stage.param=value"),
+        ("infer.=1", "expected stage.param=value"),
+    ],
+)
+def test_bad_overrides_are_config_errors_naming_the_parameter(override, message):
+    with pytest.raises(ConfigError) as info:
+        apply_overrides(load_stage_defaults(), [override])
+    assert message in str(info.value)
+
+
+def test_nested_tables_and_non_scalar_defaults(tmp_path):
+    path = tmp_path / "stages.toml"
+    path.write_text('[model]\nlayers = [1, 2]\n[model.head]\nwidth = 8\nname = "x = y"\n')
+    params = apply_overrides(load_stage_defaults(path), ["model.head.width=16", "model.head.name=a=b.c"])
+    assert params["model"]["head"] == {"width": 16, "name": "a=b.c"}
+    with pytest.raises(ConfigError, match="a list parameter cannot be set from the command line"):
+        apply_overrides(load_stage_defaults(path), ["model.layers=3"])
+    with pytest.raises(ConfigError, match=r"'model\.head\.width' is a value, not a table"):
+        apply_overrides(load_stage_defaults(path), ["model.head.width.x=3"])
+
+
+def test_manifest_errors_name_the_file(tmp_path):
+    bad = tmp_path / "stages.toml"
+    bad.write_text("[project\nheight = 3\n")
+    with pytest.raises(ConfigError, match=r"stages\.toml: not valid TOML"):
+        load_stage_defaults(bad)
+    bad.write_text("height = 3\n")
+    with pytest.raises(ConfigError, match="top-level key 'height' must be a \\[section\\]"):
+        load_stage_defaults(bad)
+    with pytest.raises(ConfigError, match="manifest not found"):
+        load_stage_defaults(tmp_path / "absent.toml")
+
+
+def test_split_override_keeps_the_value_whole():
+    assert split_override("infer.device=cuda:0") == ("infer", ["device"], "cuda:0")
+    assert split_override(" stitch.iou_threshold = 0.25 ") == ("stitch", ["iou_threshold"], "0.25")
