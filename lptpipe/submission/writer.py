@@ -1,0 +1,144 @@
+"""Writing a challenge submission: one uint16 .npz per keyframe and the split's submission.json.
+
+    writer = SubmissionWriter(results_dir, "val", "tracking", parse_meta_overrides(["use_map=true"]))
+    for scan in keyframes:
+        writer.add(scan.token, labels)             # class * 1000 + id, one per point, in file order
+    summary = writer.finish()                      # writes <results>/val/submission.json
+
+The .npz files are what np.savez_compressed(path, data=labels.astype(np.uint16)) would give, except
+that the zip member's timestamp and attributes are fixed, so identical labels give identical bytes.
+Every file goes to a temporary name in its folder first and is renamed into place, so an
+interrupted run never leaves a truncated file under a real name (the validator reports leftovers).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import zipfile
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lptpipe.errors import LptpipeError
+from lptpipe.submission.labels import label_value_problems
+from lptpipe.submission.layout import (
+    NPZ_KEY,
+    NPZ_SUFFIX,
+    check_task,
+    npz_dir,
+    npz_path,
+    submission_json_path,
+    submission_meta,
+)
+
+# The earliest time a zip entry can record; any fixed value makes the bytes reproducible.
+_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+_TOKEN = re.compile(r"[A-Za-z0-9_-]+")
+
+
+class SubmissionError(LptpipeError):
+    """Labels or a token that cannot go into a valid submission."""
+
+
+def encode_npz(labels: np.ndarray) -> bytes:
+    """The bytes of a compressed .npz holding `labels` as little-endian uint16 under key 'data'."""
+    array = np.ascontiguousarray(labels, dtype="<u2")
+    npy = io.BytesIO()
+    np.lib.format.write_array(npy, array, allow_pickle=False)
+    member = zipfile.ZipInfo(f"{NPZ_KEY}.npy", date_time=_ZIP_EPOCH)
+    member.compress_type = zipfile.ZIP_DEFLATED
+    member.create_system = 3  # unix, whatever the writing machine
+    member.external_attr = 0o644 << 16
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, mode="w", compression=zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr(member, npy.getvalue())
+    return out.getvalue()
+
+
+def write_atomically(path: Path, data: bytes) -> None:
+    """Write to a temporary name beside `path`, then rename it into place."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def check_labels(labels: np.ndarray, where: str) -> np.ndarray:
+    """Labels as uint16, or a SubmissionError naming every rule they break."""
+    labels = np.asarray(labels)
+    if labels.ndim != 1:
+        raise SubmissionError(f"{where}: labels must be 1-D, got shape {labels.shape}")
+    if not np.issubdtype(labels.dtype, np.integer):
+        raise SubmissionError(f"{where}: labels must be integers, got {labels.dtype}")
+    if labels.shape[0] == 0:
+        raise SubmissionError(f"{where}: no labels (the devkit rejects empty files)")
+    problems = label_value_problems(labels)
+    if problems:
+        raise SubmissionError(f"{where}: " + "; ".join(message for _, message in problems))
+    return labels.astype(np.uint16)
+
+
+def encode_submission_json(task: str, flags: Mapping[str, bool] | None = None) -> bytes:
+    meta = submission_meta(task, flags)
+    return (json.dumps({"meta": meta}, indent=2) + "\n").encode()
+
+
+@dataclass(frozen=True)
+class WrittenSubmission:
+    npz_dir: Path
+    submission_json: Path
+    files: int                  # keyframe files written by this writer
+    stale: tuple[Path, ...]     # .npz files in the folder that this writer did not write (kept unless removed)
+
+
+class SubmissionWriter:
+    """Writes one split of a submission; `add` every keyframe, then `finish`.
+
+    flags: use_* overrides of submission.json's meta (defaults: LiDAR only), e.g. from
+    layout.parse_meta_overrides(--meta items). Files of an earlier run in the same folder are
+    overwritten where this run writes the same keyframe; `finish` lists the others as stale.
+    """
+
+    def __init__(self, results_dir: Path, split: str, task: str, flags: Mapping[str, bool] | None = None) -> None:
+        self.results_dir = Path(results_dir)
+        self.split = split
+        self.task = check_task(task)
+        self._json = encode_submission_json(task, flags)  # bad flags fail here, before any file is written
+        self.npz_dir = npz_dir(self.results_dir, split)
+        self.npz_dir.mkdir(parents=True, exist_ok=True)
+        self._written: set[str] = set()
+
+    def add(self, lidar_token: str, labels: np.ndarray) -> Path:
+        """Write one keyframe's labels (class * 1000 + instance per point, in the scan's point order)."""
+        if not isinstance(lidar_token, str) or not _TOKEN.fullmatch(lidar_token):
+            raise SubmissionError(f"{lidar_token!r} is not a sample_data token (letters, digits, '-' and '_')")
+        if lidar_token in self._written:
+            raise SubmissionError(f"keyframe {lidar_token} was already added to this submission")
+        path = npz_path(self.results_dir, self.split, lidar_token)
+        write_atomically(path, encode_npz(check_labels(labels, str(path))))
+        self._written.add(lidar_token)
+        return path
+
+    def finish(self, *, remove_stale: bool = False) -> WrittenSubmission:
+        """Write submission.json; with remove_stale, delete .npz files this writer did not write."""
+        json_path = submission_json_path(self.results_dir, self.split)
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomically(json_path, self._json)
+        stale = tuple(
+            p for p in sorted(self.npz_dir.glob(f"*{NPZ_SUFFIX}"))
+            if p.name[: -len(NPZ_SUFFIX)] not in self._written
+        )
+        if remove_stale:
+            for p in stale:
+                p.unlink()
+        return WrittenSubmission(self.npz_dir, json_path, len(self._written), stale)
