@@ -1,0 +1,271 @@
+"""RoIAlign (Mask R-CNN) in plain torch, and its multi-level form with the FPN level mapping of HTC / mmdet.
+
+Semantics (torchvision / detectron2 `ROIAlign`):
+- A RoI [x1, y1, x2, y2] in input pixels is scaled by spatial_scale. With aligned=True the scaled corners are
+  shifted by -0.5 (pixel centres sit at integer feature coordinates, the half-pixel fix); with aligned=False they
+  are not, and the RoI is made at least 1 x 1.
+- The RoI is split into output_size bins; each bin averages sampling_ratio x sampling_ratio regularly spaced
+  bilinear samples, or ceil(roi_h / out_h) x ceil(roi_w / out_w) of them when sampling_ratio is 0 (adaptive).
+- A sample further than one pixel outside the feature map contributes 0 (it still counts in the average); one
+  within that margin is clamped onto the border. An empty RoI gives zeros.
+
+`roi_align` uses torchvision's compiled kernel where torchvision imports, `roi_align_torch` otherwise. Both give
+the same values up to float rounding, so outputs are reproducible on one machine but not bit-identical across
+the two backends.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import nn
+
+try:  # pragma: no cover - depends on the environment
+    from torchvision.ops import roi_align as _torchvision_roi_align
+except ImportError:  # torchvision is optional
+    _torchvision_roi_align = None
+
+# Bounds the gathered temporary (channels x RoIs x samples) of the plain-torch path to about 16 MB per corner.
+_MAX_CHUNK_ELEMENTS = 1 << 22
+# mmdet's level mapping adds this inside the log so that sqrt(wh) exactly at a level boundary maps upwards.
+_LEVEL_EPS = 1e-6
+
+
+def has_torchvision_roi_align() -> bool:
+    """True when the compiled torchvision kernel is used by `roi_align`."""
+    return _torchvision_roi_align is not None
+
+
+def _pair(size: int | Sequence[int]) -> tuple[int, int]:
+    if isinstance(size, int):
+        return size, size
+    height, width = size
+    return int(height), int(width)
+
+
+def _check(features: torch.Tensor, rois: torch.Tensor) -> None:
+    if features.ndim != 4:
+        raise ValueError(f"roi_align: features must be (B, C, H, W), got {tuple(features.shape)}")
+    if rois.ndim != 2 or rois.shape[1] != 5:
+        raise ValueError(f"roi_align: rois must be (R, 5) [image, x1, y1, x2, y2], got {tuple(rois.shape)}")
+
+
+def _axis_taps(coords: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Bilinear taps along one axis: (low index, high index, low weight, high weight).
+
+    Bilinear weights and the "too far outside" rule both factor into a row part and a column part, so a 2-D
+    sample's four corner weights are products of these.
+    """
+    valid = (coords >= -1.0) & (coords <= size)
+    coords = coords.clamp(min=0)
+    low = coords.floor().long()
+    at_edge = low >= size - 1
+    low = torch.where(at_edge, torch.full_like(low, size - 1), low)
+    high = torch.where(at_edge, low, low + 1)
+    coords = torch.where(at_edge, low.to(coords.dtype), coords)
+    frac = coords - low.to(coords.dtype)
+    valid = valid.to(coords.dtype)
+    return low, high, (1 - frac) * valid, frac * valid
+
+
+def _align_one_grid(
+    rows: torch.Tensor,
+    width: int,
+    y1: torch.Tensor,
+    x1: torch.Tensor,
+    bin_h: torch.Tensor,
+    bin_w: torch.Tensor,
+    grid: tuple[int, int],
+    output_size: tuple[int, int],
+) -> torch.Tensor:
+    """RoIAlign of r RoIs with a fixed sampling grid on one image given as (H * W, C) rows: (r, C, out_h, out_w).
+
+    Channels-last rows make each bilinear tap one contiguous gather of C values.
+    """
+    height = rows.shape[0] // width
+    channels = rows.shape[1]
+    out_h, out_w = output_size
+    grid_h, grid_w = grid
+    r = y1.shape[0]
+    dtype = y1.dtype
+    ph = torch.arange(out_h, device=y1.device, dtype=dtype)[None, :, None]
+    pw = torch.arange(out_w, device=y1.device, dtype=dtype)[None, :, None]
+    iy = torch.arange(grid_h, device=y1.device, dtype=dtype)[None, None, :]
+    ix = torch.arange(grid_w, device=y1.device, dtype=dtype)[None, None, :]
+    bh = bin_h[:, None, None]
+    bw = bin_w[:, None, None]
+    ys = y1[:, None, None] + ph * bh + (iy + 0.5) * bh / grid_h  # (r, out_h, grid_h)
+    xs = x1[:, None, None] + pw * bw + (ix + 0.5) * bw / grid_w  # (r, out_w, grid_w)
+    y_low, y_high, wy_low, wy_high = _axis_taps(ys, height)
+    x_low, x_high, wx_low, wx_high = _axis_taps(xs, width)
+    total = None
+    for y_idx, wy in ((y_low, wy_low), (y_high, wy_high)):
+        for x_idx, wx in ((x_low, wx_low), (x_high, wx_high)):
+            index = y_idx[:, :, :, None, None] * width + x_idx[:, None, None, :, :]
+            weight = (wy[:, :, :, None, None] * wx[:, None, None, :, :]).to(rows.dtype)
+            values = rows.index_select(0, index.reshape(-1)).view(r, out_h, grid_h, out_w, grid_w, channels)
+            term = values * weight[..., None]
+            total = term if total is None else total + term
+    pooled = total.sum(dim=(2, 4)) / (grid_h * grid_w)  # (r, out_h, out_w, C)
+    return pooled.permute(0, 3, 1, 2)
+
+
+def roi_align_torch(
+    features: torch.Tensor,
+    rois: torch.Tensor,
+    output_size: int | Sequence[int],
+    spatial_scale: float = 1.0,
+    sampling_ratio: int = 0,
+    aligned: bool = True,
+) -> torch.Tensor:
+    """Plain-torch RoIAlign (see the module docstring). features (B, C, H, W), rois (R, 5) -> (R, C, oh, ow).
+
+    Differentiable with respect to features. Adaptive sampling groups the RoIs by their sampling grid, and each
+    group is processed in chunks, so memory stays bounded for any RoI count.
+    """
+    _check(features, rois)
+    out_h, out_w = _pair(output_size)
+    channels = features.shape[1]
+    num_rois = rois.shape[0]
+    output = features.new_zeros((num_rois, channels, out_h, out_w))
+    if num_rois == 0:
+        return output
+    coord_dtype = torch.float64 if features.dtype == torch.float64 else torch.float32
+    coords = rois[:, 1:].to(coord_dtype) * spatial_scale - (0.5 if aligned else 0.0)
+    image_index = rois[:, 0].long()
+    x1, y1, x2, y2 = coords.unbind(dim=1)
+    roi_w = x2 - x1
+    roi_h = y2 - y1
+    if not aligned:
+        roi_w = roi_w.clamp(min=1.0)
+        roi_h = roi_h.clamp(min=1.0)
+    bin_h = roi_h / out_h
+    bin_w = roi_w / out_w
+    if sampling_ratio > 0:
+        grid_h = torch.full_like(image_index, sampling_ratio)
+        grid_w = torch.full_like(image_index, sampling_ratio)
+    else:
+        grid_h = torch.ceil(bin_h).long()
+        grid_w = torch.ceil(bin_w).long()
+    # An empty RoI has no samples: it keeps its zeros.
+    has_samples = (grid_h > 0) & (grid_w > 0)
+    grid_key = torch.where(has_samples, grid_h * (int(grid_w.max()) + 1) + grid_w, -1)
+    width = features.shape[3]
+    for image in torch.unique(image_index[has_samples]).tolist():
+        rows = features[image].permute(1, 2, 0).reshape(-1, channels)  # (H * W, C), channels last
+        in_image = has_samples & (image_index == image)
+        for key in torch.unique(grid_key[in_image]).tolist():
+            members = torch.nonzero(in_image & (grid_key == key)).flatten()
+            grid = (int(grid_h[members[0]]), int(grid_w[members[0]]))
+            per_chunk = max(1, _MAX_CHUNK_ELEMENTS // (channels * out_h * grid[0] * out_w * grid[1]))
+            for start in range(0, members.shape[0], per_chunk):
+                chunk = members[start : start + per_chunk]
+                output[chunk] = _align_one_grid(
+                    rows, width, y1[chunk], x1[chunk], bin_h[chunk], bin_w[chunk], grid, (out_h, out_w)
+                )
+    return output
+
+
+def roi_align(
+    features: torch.Tensor,
+    rois: torch.Tensor,
+    output_size: int | Sequence[int],
+    spatial_scale: float = 1.0,
+    sampling_ratio: int = 0,
+    aligned: bool = True,
+) -> torch.Tensor:
+    """RoIAlign: torchvision's kernel where torchvision imports, `roi_align_torch` otherwise (same arguments)."""
+    if _torchvision_roi_align is None:
+        return roi_align_torch(features, rois, output_size, spatial_scale, sampling_ratio, aligned)
+    _check(features, rois)
+    return _torchvision_roi_align(
+        features, rois.to(features.dtype), _pair(output_size), float(spatial_scale), int(sampling_ratio), aligned
+    )
+
+
+def map_rois_to_levels(rois: torch.Tensor, num_levels: int, finest_scale: float = 56.0) -> torch.Tensor:
+    """FPN level of each RoI: floor(log2(sqrt(w * h) / finest_scale + 1e-6)), clamped to 0..num_levels-1.
+
+    Level 0 is the finest map given. rois are (R, 5) [image, x1, y1, x2, y2] in input pixels.
+    """
+    widths = rois[:, 3] - rois[:, 1]
+    heights = rois[:, 4] - rois[:, 2]
+    scale = torch.sqrt((widths * heights).clamp(min=0))
+    levels = torch.floor(torch.log2(scale / finest_scale + _LEVEL_EPS))
+    return levels.clamp(min=0, max=num_levels - 1).long()
+
+
+class MultiLevelRoIAlign(nn.Module):
+    """RoIAlign over feature levels: each RoI is pooled from the one level `map_rois_to_levels` picks.
+
+    Args:
+        output_size: pooled size (7 for box heads, 14 for mask heads).
+        strides: input-pixel stride of each level given to forward, finest first (4, 8, 16, 32).
+        sampling_ratio: samples per bin and axis; 0 = adaptive (HTC), 2 in EfficientLPS's Mask R-CNN.
+        finest_scale: the RoI size sqrt(wh) that starts level 1 (56 in mmdet; smaller suits small objects).
+        aligned: half-pixel offset (True in mmdet v2 and here).
+    """
+
+    def __init__(
+        self,
+        output_size: int | Sequence[int],
+        strides: Sequence[int] = (4, 8, 16, 32),
+        sampling_ratio: int = 0,
+        finest_scale: float = 56.0,
+        aligned: bool = True,
+    ) -> None:
+        super().__init__()
+        if len(strides) == 0:
+            raise ValueError("MultiLevelRoIAlign needs at least one stride")
+        if finest_scale <= 0 or sampling_ratio < 0:
+            raise ValueError(f"MultiLevelRoIAlign: bad finest_scale {finest_scale} or sampling_ratio {sampling_ratio}")
+        self.output_size = _pair(output_size)
+        self.strides = tuple(int(s) for s in strides)
+        self.sampling_ratio = int(sampling_ratio)
+        self.finest_scale = float(finest_scale)
+        self.aligned = bool(aligned)
+
+    def forward(self, features: Sequence[torch.Tensor], rois: torch.Tensor) -> torch.Tensor:
+        """features: one (B, C, H_l, W_l) map per stride; rois (R, 5) in input pixels -> (R, C, oh, ow)."""
+        if len(features) != len(self.strides):
+            raise ValueError(f"MultiLevelRoIAlign: {len(features)} feature levels for {len(self.strides)} strides")
+        _check(features[0], rois)
+        levels = map_rois_to_levels(rois, len(self.strides), self.finest_scale)
+        output = features[0].new_zeros((rois.shape[0], features[0].shape[1], *self.output_size))
+        for level, (feature, stride) in enumerate(zip(features, self.strides, strict=True)):
+            members = torch.nonzero(levels == level).flatten()
+            if members.numel() == 0:
+                continue
+            output[members] = roi_align(
+                feature, rois[members], self.output_size, 1.0 / stride, self.sampling_ratio, self.aligned
+            )
+        return output
+
+    def extra_repr(self) -> str:
+        return (
+            f"output_size={self.output_size}, strides={self.strides}, sampling_ratio={self.sampling_ratio}, "
+            f"finest_scale={self.finest_scale}, aligned={self.aligned}"
+        )
+
+
+def as_feature_list(
+    features: Sequence[torch.Tensor] | Mapping[str, torch.Tensor], num_levels: int
+) -> list[torch.Tensor]:
+    """FPN levels as a list, finest first. A mapping is taken in its insertion order (e.g. P4, P8, P16, P32).
+
+    Raises ValueError unless there are num_levels 4-D maps of one batch size and channel count whose sizes
+    do not grow from one level to the next.
+    """
+    levels = list(features.values()) if isinstance(features, Mapping) else list(features)
+    if len(levels) != num_levels:
+        raise ValueError(f"expected {num_levels} feature levels (finest first), got {len(levels)}")
+    for level, feature in enumerate(levels):
+        if feature.ndim != 4 or feature.shape[:2] != levels[0].shape[:2]:
+            raise ValueError(
+                f"feature level {level} has shape {tuple(feature.shape)}; every level must be (B, C, H, W) "
+                f"with the (B, C) = {tuple(levels[0].shape[:2])} of level 0"
+            )
+        if level > 0 and any(a > b for a, b in zip(feature.shape[2:], levels[level - 1].shape[2:], strict=True)):
+            raise ValueError(f"feature levels must go finest to coarsest; level {level} is larger than {level - 1}")
+    return levels
