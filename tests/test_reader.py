@@ -23,8 +23,16 @@ def devkit(mini_root):
 
 def test_scenes_and_splits(mini_reader):
     assert set(mini_reader.scene_names) == {
-        "scene-0061", "scene-0103", "scene-0553", "scene-0655", "scene-0757",
-        "scene-0796", "scene-0916", "scene-1077", "scene-1094", "scene-1100",
+        "scene-0061",
+        "scene-0103",
+        "scene-0553",
+        "scene-0655",
+        "scene-0757",
+        "scene-0796",
+        "scene-0916",
+        "scene-1077",
+        "scene-1094",
+        "scene-1100",
     }
     assert mini_reader.split_scene_names("mini_val") == ["scene-0103", "scene-0916"]
     assert len(mini_reader.split_scene_names("mini_train")) == 8
@@ -71,7 +79,9 @@ def test_poses_match_the_devkit_and_invert(mini_reader, devkit):
         ref_ep[:3, 3] = ep["translation"]
         np.testing.assert_allclose(scan.sensor_to_ego, ref_cs, atol=1e-12)
         np.testing.assert_allclose(scan.ego_to_global, ref_ep, atol=1e-12)
-        np.testing.assert_allclose(invert_transform(scan.sensor_to_global) @ scan.sensor_to_global, np.eye(4), atol=1e-12)
+        np.testing.assert_allclose(
+            invert_transform(scan.sensor_to_global) @ scan.sensor_to_global, np.eye(4), atol=1e-12
+        )
         assert abs(scan.ego_to_global[2, 3]) < 1e-12  # nuScenes poses are 2-D
         # The sensor frame differs from the ego frame (LIDAR_TOP is yawed by about -90 degrees).
         assert not np.allclose(scan.sensor_to_ego[:3, :3], np.eye(3), atol=0.1)
@@ -118,7 +128,9 @@ def test_index_cache_makes_the_second_open_fast(mini_root, tmp_path, monkeypatch
     second = NuScenesReader(mini_root, "v1.0-mini")
     warm = time.perf_counter() - t0
     assert second.scene_names == first.scene_names
-    assert [s.token for s in second.scene("scene-0916").keyframes] == [s.token for s in first.scene("scene-0916").keyframes]
+    assert [s.token for s in second.scene("scene-0916").keyframes] == [
+        s.token for s in first.scene("scene-0916").keyframes
+    ]
     assert warm < cold
 
 
@@ -180,7 +192,9 @@ def test_keyframe_without_lidar_record(broken_copy):
                 rec["is_key_frame"] = False
 
     _edit_table(root, "sample_data", edit)
-    with pytest.raises(DatasetError, match=r"sample_data\.json: scene scene-0103: keyframe 2 .* has no LIDAR_TOP keyframe"):
+    with pytest.raises(
+        DatasetError, match=r"sample_data\.json: scene scene-0103: keyframe 2 .* has no LIDAR_TOP keyframe"
+    ):
         NuScenesReader(root, "v1.0-mini", use_cache=False)
 
 
@@ -213,7 +227,10 @@ def test_label_file_length_differs_from_its_scan(broken_copy):
     labels = scan.load_panoptic()
     os.unlink(scan.panoptic_path)
     np.savez_compressed(scan.panoptic_path, data=labels[:-3])
-    with pytest.raises(DatasetError, match=rf"{re.escape(scan.panoptic_path.name)}: {len(labels) - 3} labels for a scan of {len(labels)} points"):
+    with pytest.raises(
+        DatasetError,
+        match=rf"{re.escape(scan.panoptic_path.name)}: {len(labels) - 3} labels for a scan of {len(labels)} points",
+    ):
         scan.load_panoptic()
 
 
@@ -236,7 +253,7 @@ def test_nan_and_infinite_points_are_reported_and_invalid(broken_copy, caplog):
 def test_missing_dataset_and_version(tmp_path, mini_root):
     with pytest.raises(DatasetError, match="dataset root not found"):
         NuScenesReader(tmp_path / "nowhere", "v1.0-mini")
-    with pytest.raises(DatasetError, match="table folder of version v1.0-trainval not found"):
+    with pytest.raises(DatasetError, match=r"table folder of version v1\.0-trainval not found"):
         NuScenesReader(mini_root, "v1.0-trainval")
     with pytest.raises(DatasetError, match="no scene named 'scene-9999'"):
         NuScenesReader(mini_root, "v1.0-mini").scene("scene-9999")

@@ -1,0 +1,70 @@
+"""`lptpipe submit`: the challenge submission of a split from a finished work dir, validated."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lptpipe.errors import ConfigError
+
+
+def submit(
+    work: Annotated[Path, typer.Option("--work", help="Work dir of a finished `lptpipe run`.")],
+    split: Annotated[str, typer.Option("--split", help="Official split to submit (test, val, mini_val, ...).")],
+    out: Annotated[Path, typer.Option("--out", help="Results folder to write (panoptic/<split>/, <split>/).")],
+    task: Annotated[str, typer.Option("--task", help="tracking or segmentation.")] = "tracking",
+    meta: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--meta",
+            help="submission.json flag, e.g. --meta use_map=true (repeatable). "
+            "Defaults: use_lidar=true, the others false.",
+        ),
+    ] = None,
+) -> None:
+    """Write <out>/panoptic/<split>/<lidar_token>_panoptic.npz for every keyframe of the split and
+    <out>/<split>/submission.json, then validate the folder as the server and the devkit would.
+
+    Every scene of the split must have finished in the work dir. Files of an earlier submission of the
+    same split in <out> that this one does not write are removed, so the folder holds exactly one run.
+    """
+    from lptpipe.data.nuscenes import NuScenesReader
+    from lptpipe.submission.layout import check_task, parse_meta_overrides
+    from lptpipe.submission.report import render_problems
+    from lptpipe.submission.validator import validate_submission
+    from lptpipe.submission.writer import SubmissionWriter
+    from lptpipe.workdir import IncompleteRunError, iter_scene_labels, load_settings, unfinished_scenes
+
+    check_task(task)
+    flags = parse_meta_overrides(meta or [])
+    settings = load_settings(work)
+    reader = NuScenesReader(settings.dataroot, settings.version)
+    scenes = reader.split_scene_names(split)
+    not_run = [s for s in scenes if s not in settings.scenes]
+    if not_run:
+        raise ConfigError(
+            f"{work}: {len(not_run)} scene(s) of {split} were never run here: {', '.join(not_run)}; "
+            f"run them with `lptpipe run --work {work} --split {split} ...`"
+        )
+    missing = unfinished_scenes(work, scenes)
+    if missing:
+        raise IncompleteRunError(
+            f"{work}: {len(missing)} scene(s) of {split} have not finished: {', '.join(missing)}; "
+            f"see `lptpipe status --work {work}`"
+        )
+    writer = SubmissionWriter(out, split, task, flags)
+    for name in scenes:
+        for token, labels in iter_scene_labels(work, reader, name):
+            writer.add(token, labels)
+    written = writer.finish(remove_stale=True)
+    if written.stale:
+        typer.echo(
+            f"removed {len(written.stale)} file(s) of an earlier submission that this one does not have", err=True
+        )
+    problems = validate_submission(out, reader, split, task=task)
+    if problems:
+        typer.echo(render_problems(problems, out, split), err=True)
+        raise typer.Exit(1)
+    typer.echo(f"submission written and valid: {written.files} keyframes of {len(scenes)} scenes in {out} ({task})")

@@ -1,0 +1,84 @@
+"""The oracle backend: the ground truth of a triplet's points rasterised into its range image.
+
+It measures what the non-learned parts of the method (projection, KNN back-projection, segregation,
+stitching) lose: everything the network would have to get right is given. Instance ids are renumbered
+at random per triplet (seeded), so nothing downstream can lean on ground-truth ids.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Sequence
+
+import numpy as np
+
+from lptpipe.inference.backend import TripletInput
+from lptpipe.inference.panoptic import PanopticImage
+from lptpipe.taxonomy import LABEL_DIVISOR, load_taxonomy
+
+
+def oracle_rng(seed: int, scene: str, triplet: int) -> np.random.Generator:
+    """The renumbering generator of one triplet: independent of run order and of other triplets."""
+    return np.random.default_rng([seed, zlib.crc32(scene.encode()), triplet])
+
+
+def oracle_panoptic(pixel_point: np.ndarray, gt_general: np.ndarray, rng: np.random.Generator) -> PanopticImage:
+    """Panoptic image from the ground truth of the point each pixel keeps.
+
+    pixel_point: (H, W) int32, the accumulated point index per pixel, -1 where empty.
+    gt_general: (P,) uint16 ground-truth labels of the accumulated points (general class * 1000 + instance).
+    Things are identified by (class, scene-level instance), so one object seen in several member scans
+    of the triplet is one local instance, as a network that sees the merged cloud would label it.
+    """
+    taxonomy = load_taxonomy()
+    occupied = pixel_point >= 0
+    labels = gt_general[pixel_point[occupied]].astype(np.int64)
+    sem_points = taxonomy.general_to_challenge[labels // LABEL_DIVISOR]
+    thing = (sem_points >= 1) & (sem_points < taxonomy.min_stuff_challenge_id)
+    key = sem_points.astype(np.int64) * LABEL_DIVISOR + labels % LABEL_DIVISOR
+    unique_keys, inverse = np.unique(np.where(thing, key, -1), return_inverse=True)
+    thing_keys = unique_keys[unique_keys >= 0]
+    k = len(thing_keys)
+    # New ids for the thing keys: a random permutation of 1..k; index 0 of `unique_keys` is -1 when present.
+    new_ids = np.zeros(len(unique_keys), dtype=np.int64)
+    offset = len(unique_keys) - k
+    permutation = rng.permutation(k) + 1
+    new_ids[offset:] = permutation
+    instance_class = np.zeros(k, dtype=np.uint8)
+    instance_class[permutation - 1] = (thing_keys // LABEL_DIVISOR).astype(np.uint8)
+
+    semantic = np.zeros(pixel_point.shape, dtype=np.uint8)
+    instance = np.zeros(pixel_point.shape, dtype=np.uint16)
+    semantic[occupied] = sem_points
+    instance[occupied] = new_ids[inverse].astype(np.uint16)
+    return PanopticImage(
+        semantic=semantic,
+        instance=instance,
+        instance_class=instance_class,
+        instance_score=np.ones(k, dtype=np.float32),
+    )
+
+
+class OracleBackend:
+    """InferenceBackend that rasterises the ground truth, with seeded per-triplet renumbering."""
+
+    name = "oracle"
+
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = int(seed)
+
+    def needs_ground_truth(self) -> bool:
+        return True
+
+    def raw_inputs(self) -> list:
+        return []
+
+    def infer(self, batch: Sequence[TripletInput]) -> list[PanopticImage]:
+        out = []
+        for item in batch:
+            if item.ground_truth is None:
+                raise ValueError(f"scene {item.scene} triplet {item.triplet}: the oracle backend needs ground truth")
+            out.append(
+                oracle_panoptic(item.pixel_point, item.ground_truth, oracle_rng(self.seed, item.scene, item.triplet))
+            )
+        return out

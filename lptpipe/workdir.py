@@ -1,0 +1,195 @@
+"""A pipeline work dir as the commands see it: its recorded settings, and the labels its runs produced.
+
+<work>/run.json records what `lptpipe run` was asked (dataset, scenes, overrides, backend, checkpoint),
+so that `resume`, `status`, `submit` and `eval --work` need nothing but the work dir.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lptpipe.data.nuscenes import NuScenesReader, scan_point_count
+from lptpipe.errors import ConfigError, LptpipeError
+from lptpipe.pipeline.errors import WorkFileError
+from lptpipe.pipeline.manifest import STATUS_DONE, SceneManifest
+from lptpipe.pipeline.params import StageParams, apply_overrides, load_stage_defaults
+from lptpipe.pipeline.run_config import RUN_CONFIG_NAME, load_run_config, save_run_config
+
+FINAL_STAGE = "stitch"
+
+
+class IncompleteRunError(LptpipeError):
+    """The work dir does not hold finished labels for every scene asked for."""
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What a run was asked: recorded in run.json, read back by resume, status, submit and eval."""
+
+    dataroot: str
+    version: str
+    scenes: tuple[str, ...]
+    overrides: tuple[str, ...] = ()
+    checkpoint: str | None = None
+    jobs: int = 1
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "dataroot": self.dataroot,
+            "version": self.version,
+            "scenes": list(self.scenes),
+            "overrides": list(self.overrides),
+            "checkpoint": self.checkpoint,
+            "jobs": self.jobs,
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], path: Path) -> RunSettings:
+        try:
+            return cls(
+                dataroot=str(data["dataroot"]),
+                version=str(data["version"]),
+                scenes=tuple(data["scenes"]),
+                overrides=tuple(data.get("overrides", ())),
+                checkpoint=data.get("checkpoint"),
+                jobs=int(data.get("jobs", 1)),
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            raise WorkFileError(path, f"run settings are incomplete or malformed ({e})") from None
+
+    def params(self) -> StageParams:
+        return apply_overrides(load_stage_defaults(), list(self.overrides))
+
+
+def load_settings(work_dir: Path) -> RunSettings:
+    return RunSettings.from_json(load_run_config(work_dir), Path(work_dir) / RUN_CONFIG_NAME)
+
+
+def record_settings(work_dir: Path, settings: RunSettings) -> RunSettings:
+    """Save the settings of a new run, merged with those of earlier runs in the same work dir.
+
+    A work dir belongs to one dataset: another data root or version is refused. Scenes accumulate
+    (earlier ones first), so `resume` and `status` cover every scene the work dir holds.
+    """
+    work_dir = Path(work_dir)
+    if (work_dir / RUN_CONFIG_NAME).exists():
+        old = load_settings(work_dir)
+        same_root = Path(old.dataroot).resolve() == Path(settings.dataroot).resolve()
+        if not same_root or old.version != settings.version:
+            raise ConfigError(
+                f"{work_dir} holds a run of {old.dataroot} ({old.version}); it cannot also hold "
+                f"{settings.dataroot} ({settings.version}): use another --work"
+            )
+        scenes = tuple(dict.fromkeys([*old.scenes, *settings.scenes]))
+        settings = RunSettings(
+            settings.dataroot, settings.version, scenes, settings.overrides, settings.checkpoint, settings.jobs
+        )
+    save_run_config(work_dir, settings.to_json())
+    return settings
+
+
+def check_scene_names(reader: NuScenesReader, scenes: Sequence[str]) -> None:
+    unknown = [s for s in scenes if s not in set(reader.scene_names)]
+    if unknown:
+        raise ConfigError(
+            f"{reader.dataroot / reader.version}: no scene named {', '.join(unknown)}; "
+            f"it holds {len(reader.scene_names)} scenes ({', '.join(reader.scene_names[:5])}"
+            f"{', ...' if len(reader.scene_names) > 5 else ''})"
+        )
+
+
+def unfinished_scenes(work_dir: Path, scenes: Sequence[str]) -> list[str]:
+    """Scenes whose final stage is not done (never ran, failed, interrupted, or its file is gone)."""
+    out = []
+    for scene in scenes:
+        record = SceneManifest.load(Path(work_dir) / scene, scene).get(FINAL_STAGE)
+        output = Path(work_dir) / scene / f"{FINAL_STAGE}.parquet"
+        if record is None or record.status != STATUS_DONE or not output.is_file():
+            out.append(scene)
+    return out
+
+
+def iter_scene_labels(work_dir: Path, reader: NuScenesReader, scene: str) -> Iterator[tuple[str, np.ndarray]]:
+    """(lidar token, uint16 labels) of every keyframe of a finished scene, in keyframe order."""
+    from lptpipe.pipeline.parquet_io import RowGroupReader, column_numpy
+    from stages.stitch import SCHEMA
+
+    path = Path(work_dir) / scene / f"{FINAL_STAGE}.parquet"
+    keyframes = reader.scene(scene).keyframes
+    with RowGroupReader(path, SCHEMA) as src:
+        if src.num_row_groups != len(keyframes):
+            raise WorkFileError(path, f"{src.num_row_groups} keyframes of labels for a scene of {len(keyframes)}")
+        for i, scan in enumerate(keyframes):
+            labels = column_numpy(src.read_row_group(i), "label")
+            expected = scan_point_count(scan.path)
+            if labels.shape[0] != expected:
+                raise WorkFileError(path, f"keyframe {i}: {labels.shape[0]} labels for a scan of {expected} points")
+            yield scan.token, labels
+
+
+class WorkDirPredictions:
+    """Predictions of a work dir as the evaluator takes them: a callable lidar token -> uint16 labels.
+
+    Reads one scene's stitch output at a time, in the order the evaluator asks for keyframes.
+    """
+
+    def __init__(self, work_dir: Path, reader: NuScenesReader, scenes: Sequence[str]) -> None:
+        missing = unfinished_scenes(work_dir, scenes)
+        if missing:
+            raise IncompleteRunError(
+                f"{work_dir}: no finished labels for {len(missing)} of {len(scenes)} scene(s): "
+                f"{', '.join(missing)}; run `lptpipe resume --work {work_dir}` or `lptpipe status --work {work_dir}`"
+            )
+        self.work_dir = Path(work_dir)
+        self.reader = reader
+        self._scene_of = {scan.token: name for name in scenes for scan in reader.scene(name).keyframes}
+        self._scene: str | None = None
+        self._labels: dict[str, np.ndarray] = {}
+
+    def __call__(self, lidar_token: str) -> np.ndarray:
+        scene = self._scene_of.get(lidar_token)
+        if scene is None:
+            raise KeyError(f"keyframe {lidar_token} belongs to no scene of this evaluation")
+        if scene != self._scene:
+            self._labels = dict(iter_scene_labels(self.work_dir, self.reader, scene))
+            self._scene = scene
+        return self._labels[lidar_token]
+
+
+def pipeline_resources(settings: RunSettings) -> Any:
+    from stages.common import PipelineResources
+
+    return PipelineResources(dataroot=settings.dataroot, version=settings.version, checkpoint=settings.checkpoint)
+
+
+def execute(
+    work_dir: Path,
+    settings: RunSettings,
+    *,
+    jobs: int | None = None,
+    from_stage: str | None = None,
+    only_stage: str | None = None,
+    scenes: Sequence[str] | None = None,
+    show_progress: bool = True,
+) -> Any:
+    """Run the pipeline of `stages.STAGES` with the recorded settings; returns the runner's RunResult."""
+    from lptpipe.pipeline.runner import run_pipeline
+    from stages import STAGES
+
+    return run_pipeline(
+        STAGES,
+        list(scenes if scenes is not None else settings.scenes),
+        work_dir,
+        settings.params(),
+        resources=pipeline_resources(settings),
+        jobs=jobs if jobs is not None else settings.jobs,
+        from_stage=from_stage,
+        only_stage=only_stage,
+        show_progress=show_progress,
+    )

@@ -1,0 +1,145 @@
+"""infer: a panoptic range image per triplet, from the oracle (ground truth) or the network.
+
+One row group per triplet with one row per pixel (row-major): challenge class, compact local
+instance id (0 for stuff and void), and the instance's confidence (0 where there is no instance).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from lptpipe.errors import ConfigError
+from lptpipe.geometry.projection import range_image
+from lptpipe.inference.backend import InferenceBackend, TripletInput
+from lptpipe.inference.oracle import OracleBackend
+from lptpipe.inference.panoptic import PanopticImage
+from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
+from lptpipe.pipeline.stage import Stage, StageContext
+from stages import accumulate, project
+from stages.common import PipelineResources, keyframe_label_files, table_files
+
+SCHEMA = pa.schema(
+    [
+        ("semantic", pa.uint8()),
+        ("instance", pa.uint16()),
+        ("score", pa.float32()),
+    ]
+)
+
+BACKENDS = ("oracle", "model")
+
+
+def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> InferenceBackend:
+    backend = params["backend"]
+    if backend == "oracle":
+        return OracleBackend(seed=int(params["seed"]))
+    if backend == "model":
+        from lptpipe.inference.model_backend import ModelBackend
+
+        return ModelBackend.from_checkpoint(
+            resources.checkpoint, device=str(params["device"]), autocast=bool(params["autocast"])
+        )
+    raise ConfigError(f"infer.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+
+
+def inputs(scene: str, params: Mapping[str, Any], resources: PipelineResources) -> list[Path]:
+    backend = params["backend"]
+    if backend == "oracle":
+        return table_files(resources) + keyframe_label_files(scene, resources)
+    if backend == "model":
+        from lptpipe.inference.model_backend import resolve_checkpoint
+
+        return [resolve_checkpoint(resources.checkpoint)]
+    raise ConfigError(f"infer.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+
+
+def panoptic_columns(panoptic: PanopticImage) -> dict[str, np.ndarray]:
+    instance = panoptic.instance.reshape(-1)
+    scores = np.concatenate([[0.0], panoptic.instance_score]).astype(np.float32)
+    return {
+        "semantic": panoptic.semantic.reshape(-1).astype(np.uint8),
+        "instance": instance.astype(np.uint16),
+        "score": scores[instance.astype(np.int64)],
+    }
+
+
+def panoptic_from_columns(group: pa.Table, height: int, width: int) -> PanopticImage:
+    """The PanopticImage of one infer row group (its instance table rebuilt from the pixels)."""
+    semantic = column_numpy(group, "semantic").reshape(height, width)
+    instance = column_numpy(group, "instance").reshape(height, width)
+    score = column_numpy(group, "score")
+    k = int(instance.max(initial=0))
+    flat = instance.reshape(-1).astype(np.int64)
+    first = np.full(k + 1, -1, dtype=np.int64)
+    order = np.flatnonzero(flat)[::-1]
+    first[flat[order]] = order
+    if k and (first[1:] < 0).any():
+        raise ValueError(f"infer output: instance ids are not compact 1..{k}")
+    instance_class = semantic.reshape(-1)[first[1:]].astype(np.uint8)
+    instance_score = score[first[1:]].astype(np.float32)
+    return PanopticImage(
+        semantic=semantic, instance=instance, instance_class=instance_class, instance_score=instance_score
+    )
+
+
+def _triplets(ctx: StageContext, needs_gt: bool) -> Iterator[TripletInput]:
+    resources: PipelineResources = ctx.resources
+    keyframes = resources.scene(ctx.scene).keyframes
+    labels: dict[int, np.ndarray] = {}
+    with (
+        RowGroupReader(ctx.upstream_path("accumulate"), accumulate.SCHEMA) as acc,
+        RowGroupReader(ctx.upstream_path("project"), project.SCHEMA) as proj,
+    ):
+        if acc.num_row_groups != proj.num_row_groups:
+            raise ValueError(f"accumulate has {acc.num_row_groups} triplets but project {proj.num_row_groups}")
+        height, width = project.image_size(ctx.upstream_path("project"))
+        for t in range(acc.num_row_groups):
+            a = acc.read_row_group(t)
+            p = proj.read_row_group(t)
+            rows, cols, kept = column_numpy(p, "row"), column_numpy(p, "col"), column_numpy(p, "kept")
+            ranges = column_numpy(p, "range")
+            pixel_point = project.pixel_point_image(rows, cols, kept, height, width)
+            points, _ = project.points_of(a)
+            image = range_image(points, pixel_point, ranges)
+            gt = None
+            if needs_gt:
+                scans = column_numpy(a, "scan")
+                members = np.unique(scans)
+                for old in [i for i in labels if i < members[0]]:
+                    del labels[old]
+                for i in members:
+                    if int(i) not in labels:
+                        labels[int(i)] = keyframes[int(i)].load_panoptic()
+                gt = np.empty(len(scans), dtype=np.uint16)
+                point = column_numpy(a, "point")
+                for i in members:
+                    sel = scans == i
+                    gt[sel] = labels[int(i)][point[sel]]
+            yield TripletInput(scene=ctx.scene, triplet=t, image=image, pixel_point=pixel_point, ground_truth=gt)
+
+
+def run(ctx: StageContext) -> None:
+    backend = make_backend(ctx.params, ctx.resources)
+    batch_size = int(ctx.params["batch_size"])
+    if batch_size < 1:
+        raise ConfigError(f"infer.batch_size must be at least 1, got {batch_size}")
+    num = len(ctx.resources.scene(ctx.scene).keyframes)
+    with RowGroupWriter(ctx.output, SCHEMA) as out:
+        batch: list[TripletInput] = []
+        for item in ctx.progress(_triplets(ctx, backend.needs_ground_truth()), total=num, desc=f"{ctx.scene} infer"):
+            batch.append(item)
+            if len(batch) == batch_size:
+                for panoptic in backend.infer(batch):
+                    out.write(panoptic_columns(panoptic))
+                batch = []
+        if batch:
+            for panoptic in backend.infer(batch):
+                out.write(panoptic_columns(panoptic))
+
+
+STAGE = Stage("infer", "1", run, upstream=("accumulate", "project"), params="infer", inputs=inputs)

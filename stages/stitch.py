@@ -1,0 +1,52 @@
+"""stitch: scene-wide track ids, by the streaming reducer over consecutive triplets.
+
+One row group per keyframe, in keyframe order: the final label of every point of that keyframe's
+scan (challenge class * 1000 + track id), as the submission encodes it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
+from lptpipe.pipeline.stage import Stage, StageContext
+from lptpipe.tracking.stitch import StitchParams, TrackStitcher
+from stages import accumulate, segregate
+
+SCHEMA = pa.schema([("label", pa.uint16())])
+MAX_REUSE_NOTES = 5  # the manifest names the first few reused ids and counts the rest
+
+
+def members_of(group: pa.Table) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    scan = column_numpy(group, "scan")
+    semantic = column_numpy(group, "semantic")
+    instance = column_numpy(group, "instance")
+    starts = np.flatnonzero(np.r_[True, scan[1:] != scan[:-1]])
+    ends = np.r_[starts[1:], len(scan)]
+    return [(int(scan[a]), semantic[a:b], instance[a:b]) for a, b in zip(starts, ends, strict=True)]
+
+
+def run(ctx: StageContext) -> None:
+    stitcher = TrackStitcher(
+        StitchParams.from_mapping(ctx.params), num_scans=accumulate.num_scans_of(ctx.upstream_path("accumulate"))
+    )
+    reused = 0
+    with (
+        RowGroupReader(ctx.upstream_path("segregate"), segregate.SCHEMA) as src,
+        RowGroupWriter(ctx.output, SCHEMA) as out,
+    ):
+        for t in ctx.progress(range(src.num_row_groups), total=src.num_row_groups, desc=f"{ctx.scene} stitch"):
+            stitched = stitcher.push(members_of(src.read_row_group(t)))
+            if stitched.scan_index != t:
+                raise ValueError(f"triplet {t} ends with scan {stitched.scan_index}, expected scan {t}")
+            out.write({"label": stitched.panoptic})
+            for event in stitched.events:
+                reused += 1
+                if reused <= MAX_REUSE_NOTES:
+                    ctx.note(event.message)
+    if reused > MAX_REUSE_NOTES:
+        ctx.note(f"{reused} track ids in all were given again because a class ran out of its 999 ids")
+
+
+STAGE = Stage("stitch", "1", run, upstream=("accumulate", "segregate"), params="stitch")

@@ -1,0 +1,340 @@
+"""The whole pipeline on the synthetic mini dataset, as a user runs it: lptpipe run / resume / status / submit."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from lptpipe.cli import app
+from lptpipe.data.nuscenes import NuScenesReader
+from lptpipe.errors import LptpipeError
+from lptpipe.pipeline.manifest import SceneManifest
+from lptpipe.submission.labels import label_value_problems
+from lptpipe.workdir import iter_scene_labels
+
+VAL = ("scene-0103", "scene-0916")
+STAGES = ("accumulate", "project", "infer", "backproject", "segregate", "stitch")
+
+
+def cli(*args: str) -> tuple[int, str]:
+    """(exit code, output) of a command, with lptpipe's errors handled as lptpipe.cli.main does."""
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    if isinstance(result.exception, LptpipeError):
+        return 2, result.output + f"error: {result.exception}"
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        raise result.exception
+    return result.exit_code, result.output
+
+
+def run_val(data: Path, work: Path, *extra: str) -> tuple[int, str]:
+    return cli(
+        "run",
+        "--data",
+        data,
+        "--version",
+        "v1.0-mini",
+        "--split",
+        "mini_val",
+        "--work",
+        work,
+        "--backend",
+        "oracle",
+        "--quiet",
+        *extra,
+    )
+
+
+def devkit_scores(data: Path, results: Path, out: Path) -> dict:
+    from nuscenes import NuScenes
+    from nuscenes.eval.panoptic.evaluate import NuScenesPanopticEval
+
+    nusc = NuScenes(version="v1.0-mini", dataroot=str(data), verbose=False)
+    NuScenesPanopticEval(
+        nusc,
+        results_folder=str(results),
+        eval_set="mini_val",
+        task="tracking",
+        min_inst_points=15,
+        out_dir=str(out),
+        verbose=False,
+    ).evaluate()
+    return json.loads((out / "tracking-result.json").read_text())["tracking"]["all"]
+
+
+def stage_runs(work: Path, scene: str) -> dict[str, str]:
+    manifest = SceneManifest.load(work / scene, scene)
+    return {name: rec.started for name, rec in manifest.stages.items()}
+
+
+def file_bytes(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def oracle_run(mini_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    work = tmp_path_factory.mktemp("oracle") / "work"
+    code, out = run_val(mini_root, work)
+    assert code == 0, out
+    return work
+
+
+def test_oracle_run_submits_a_valid_submission_the_devkit_scores_high(oracle_run, mini_root, tmp_path):
+    results = tmp_path / "results"
+    code, out = cli("submit", "--work", oracle_run, "--split", "mini_val", "--out", results)
+    assert code == 0, out
+    assert "submission written and valid: 10 keyframes of 2 scenes" in out
+    code, out = cli(
+        "validate-submission",
+        results,
+        "--data",
+        mini_root,
+        "--version",
+        "v1.0-mini",
+        "--split",
+        "mini_val",
+        "--task",
+        "tracking",
+    )
+    assert code == 0 and "submission valid" in out
+    meta = json.loads((results / "mini_val" / "submission.json").read_text())["meta"]
+    assert meta == {
+        "task": "tracking",
+        "use_camera": False,
+        "use_lidar": True,
+        "use_radar": False,
+        "use_map": False,
+        "use_external": False,
+    }
+    scores = devkit_scores(mini_root, results, tmp_path / "devkit")
+    # The ceiling of the non-learned parts on 5-keyframe scenes; the 40-keyframe figures of the issue
+    # (PQ >= 0.97, TQ >= 0.95, PAT >= 0.95 at every traffic level) are in the slow test below.
+    assert scores["PQ"] >= 0.95 and scores["TQ"] >= 0.93 and scores["PAT"] >= 0.94, scores
+
+
+def test_labels_are_full_length_and_encode_classes_and_tracks(oracle_run, mini_reader):
+    for scene in VAL:
+        tokens = []
+        for token, labels in iter_scene_labels(oracle_run, mini_reader, scene):
+            assert labels.dtype == np.uint16
+            assert not label_value_problems(labels)
+            tokens.append(token)
+        assert tokens == [k.token for k in mini_reader.scene(scene).keyframes]
+
+
+def test_second_run_skips_everything_and_a_parameter_reruns_only_downstream(oracle_run, mini_root):
+    before = {s: stage_runs(oracle_run, s) for s in VAL}
+    code, out = run_val(mini_root, oracle_run)
+    assert code == 0 and "0 stage run(s), 12 up to date" in out, out
+    assert {s: stage_runs(oracle_run, s) for s in VAL} == before
+    code, out = run_val(mini_root, oracle_run, "--set", "backproject.k=5")
+    assert code == 0 and "6 stage run(s), 6 up to date" in out, out
+    for scene in VAL:
+        after = stage_runs(oracle_run, scene)
+        assert [s for s in STAGES if after[s] != before[scene][s]] == ["backproject", "segregate", "stitch"]
+        manifest = SceneManifest.load(oracle_run / scene, scene)
+        assert manifest.get("backproject").params["k"] == 5
+    # Back to the defaults: the same three stages rerun, and the labels come back byte for byte.
+    code, out = run_val(mini_root, oracle_run)
+    assert code == 0 and "6 stage run(s), 6 up to date" in out, out
+
+
+def test_status_shows_done_then_stale_after_a_scan_changes(broken_copy, tmp_path):
+    root = broken_copy()
+    work = tmp_path / "work"
+    assert (
+        cli(
+            "run",
+            "--data",
+            root,
+            "--version",
+            "v1.0-mini",
+            "--scene",
+            "scene-0103",
+            "--work",
+            work,
+            "--backend",
+            "oracle",
+            "--quiet",
+        )[0]
+        == 0
+    )
+    code, out = cli("status", "--work", work)
+    assert code == 0 and "1 scene(s) x 6 stage(s): 6 done" in out, out
+    scan = NuScenesReader(root, "v1.0-mini", use_cache=False).scene("scene-0103").keyframes[1]
+    points = np.fromfile(scan.path, dtype="<f4").reshape(-1, 5)
+    points[:, 3] = np.clip(points[:, 3] + 1, 0, 255)  # another intensity: the same file name, new content
+    os.unlink(scan.path)
+    points.tofile(scan.path)
+    code, out = cli("status", "--work", work)
+    assert code == 0 and "6 stale" in out, out
+    code, out = cli("status", "--work", work, "--fast")
+    assert "6 done" in out
+    code, out = cli("resume", "--work", work, "--quiet")
+    assert code == 0 and "6 stage run(s), 0 up to date" in out, out
+
+
+def test_two_runs_are_byte_identical(oracle_run, mini_root, tmp_path):
+    work = tmp_path / "again"
+    assert run_val(mini_root, work)[0] == 0
+    for scene in VAL:
+        for stage in STAGES:
+            assert (work / scene / f"{stage}.parquet").read_bytes() == (
+                oracle_run / scene / f"{stage}.parquet"
+            ).read_bytes()
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert cli("submit", "--work", oracle_run, "--split", "mini_val", "--out", a)[0] == 0
+    assert cli("submit", "--work", work, "--split", "mini_val", "--out", b)[0] == 0
+    assert file_bytes(a) == file_bytes(b)
+
+
+def test_jobs_2_gives_the_same_outputs(oracle_run, mini_root, tmp_path):
+    work = tmp_path / "parallel"
+    code, out = run_val(mini_root, work, "--jobs", "2")
+    assert code == 0, out
+    for scene in VAL:
+        assert (work / scene / "stitch.parquet").read_bytes() == (oracle_run / scene / "stitch.parquet").read_bytes()
+
+
+def test_a_broken_scan_fails_its_scene_only(broken_copy, tmp_path):
+    root = broken_copy()
+    reader = NuScenesReader(root, "v1.0-mini", use_cache=False)
+    scan = reader.scene("scene-0916").keyframes[2]
+    data = scan.path.read_bytes()
+    os.unlink(scan.path)
+    scan.path.write_bytes(data[:-13])
+    work = tmp_path / "work"
+    code, out = run_val(root, work)
+    assert code == 1
+    assert "scene-0916" in out and scan.path.name in out and "not a multiple of 20" in out
+    assert SceneManifest.load(work / "scene-0916", "scene-0916").get("accumulate").status == "failed"
+    done = dict(iter_scene_labels(work, reader, "scene-0103"))
+    assert len(done) == len(reader.scene("scene-0103").keyframes)
+    assert all(not label_value_problems(labels) for labels in done.values())
+    # The submission refuses the unfinished split, and says which scene.
+    code, out = cli("submit", "--work", work, "--split", "mini_val", "--out", tmp_path / "r")
+    assert code == 2 and "scene-0916" in out and "not finished" in out
+    # Fix the scan and resume: only the broken scene runs.
+    os.unlink(scan.path)
+    scan.path.write_bytes(data)
+    code, out = cli("resume", "--work", work, "--quiet")
+    assert code == 0 and "6 stage run(s), 6 up to date" in out, out
+
+
+def test_bad_command_lines_are_clear_errors(mini_root, tmp_path):
+    code, out = run_val(mini_root, tmp_path / "w", "--set", "backproject.kk=3")
+    assert code == 2 and "kk" in out
+    code, out = cli(
+        "run", "--data", mini_root, "--version", "v1.0-mini", "--scene", "scene-9999", "--work", tmp_path / "w"
+    )
+    assert code == 2 and "no scene named scene-9999" in out
+    code, out = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--work", tmp_path / "w")
+    assert code == 2 and "either --scene" in out
+    code, out = cli("resume", "--work", tmp_path / "nowhere")
+    assert code == 2 and "run.json" in out
+
+
+def test_oracle_on_a_split_without_ground_truth_stops_at_once(tmp_path):
+    from lptpipe.data.synth import make_dataset
+
+    root = make_dataset(tmp_path / "test", version="v1.0-test", seed=3, scenes=1, keyframes=2)
+    scene = NuScenesReader(root, "v1.0-test").scene_names[0]
+    code, out = cli(
+        "run",
+        "--data",
+        root,
+        "--version",
+        "v1.0-test",
+        "--scene",
+        scene,
+        "--work",
+        tmp_path / "w",
+        "--backend",
+        "oracle",
+    )
+    assert code == 2 and "no panoptic ground truth" in out and "--backend model" in out
+    assert not (tmp_path / "w").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# Killed at any moment, then resumed: the same submission, byte for byte
+
+_RUNNER = """
+import sys
+from lptpipe.cli import main
+sys.argv = ["lptpipe"] + sys.argv[1:]
+main()
+"""
+
+
+def _lptpipe(*args: str, env: dict) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-c", _RUNNER, *map(str, args)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+
+
+@pytest.mark.parametrize(
+    "kill_after", ["accumulate.parquet.tmp", "infer.parquet.tmp", "stitch.parquet.tmp", "scene-0916/project.parquet"]
+)
+def test_sigkill_then_resume_gives_the_same_submission(kill_after, oracle_run, mini_root, tmp_path):
+    env = dict(os.environ)
+    work = tmp_path / "work"
+    proc = _lptpipe(
+        "run",
+        "--data",
+        mini_root,
+        "--version",
+        "v1.0-mini",
+        "--split",
+        "mini_val",
+        "--work",
+        work,
+        "--backend",
+        "oracle",
+        "--quiet",
+        env=env,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if any(str(p).endswith(kill_after) for p in work.rglob("*")):
+            break
+        time.sleep(0.005)
+    killed = proc.poll() is None
+    if killed:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert killed, f"the run ended before {kill_after} appeared"
+    resumed = _lptpipe("resume", "--work", work, "--quiet", env=env)
+    output = resumed.communicate(timeout=300)[0].decode()
+    assert resumed.returncode == 0, output
+    assert not list(work.rglob("*.tmp"))
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert cli("submit", "--work", oracle_run, "--split", "mini_val", "--out", a)[0] == 0
+    assert cli("submit", "--work", work, "--split", "mini_val", "--out", b)[0] == 0
+    assert file_bytes(a) == file_bytes(b)
+
+
+# ------------------------------------------------------------------------------------------------
+# The issue's oracle ceiling at every traffic level (longer scenes)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("traffic", ["sparse", "normal", "dense"])
+def test_oracle_ceiling_at_each_traffic_level(traffic, tmp_path):
+    from lptpipe.data.synth import make_dataset
+
+    root = make_dataset(tmp_path / "data", version="v1.0-mini", seed=1, keyframes=20, traffic=traffic)
+    work = tmp_path / "work"
+    code, out = run_val(root, work, "--jobs", "2")
+    assert code == 0, out
+    assert cli("submit", "--work", work, "--split", "mini_val", "--out", tmp_path / "r")[0] == 0
+    scores = devkit_scores(root, tmp_path / "r", tmp_path / "devkit")
+    assert scores["PQ"] >= 0.97 and scores["TQ"] >= 0.95 and scores["PAT"] >= 0.95, scores
