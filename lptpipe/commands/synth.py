@@ -1,0 +1,101 @@
+"""`lptpipe synth`: make a synthetic Panoptic nuScenes dataset in the real nuScenes v1.0 layout."""
+
+from __future__ import annotations
+
+import enum
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+class Version(enum.StrEnum):
+    mini = "v1.0-mini"
+    trainval = "v1.0-trainval"
+    test = "v1.0-test"
+
+
+class Traffic(enum.StrEnum):
+    sparse = "sparse"
+    normal = "normal"
+    dense = "dense"
+
+
+def synth(
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            help="Dataset root to create. Must be new or empty; a folder holding an earlier synthetic "
+            "dataset of the same version is replaced only with --overwrite.",
+        ),
+    ],
+    version: Annotated[
+        Version,
+        typer.Option(
+            help="nuScenes version to write. v1.0-mini: the ten real mini scene names; v1.0-trainval: names from "
+            "the official train and val lists; v1.0-test: test names, without panoptic/lidarseg labels.",
+        ),
+    ] = Version.mini,
+    seed: Annotated[int, typer.Option(min=0, help="World seed. The same seed gives a byte-identical dataset.")] = 0,
+    scenes: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="Number of scenes (default: all of the version's list). mini: the first N of the ten in name "
+            "order; trainval: about 80 percent from train, then val; test: the first N test scenes.",
+        ),
+    ] = None,
+    keyframes: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            max=400,
+            help="2 Hz keyframes per scene (real scenes have about 40).",
+        ),
+    ] = 40,
+    traffic: Annotated[Traffic, typer.Option(help="How many vehicles, cyclists and pedestrians.")] = Traffic.normal,
+    sweeps: Annotated[
+        bool,
+        typer.Option(
+            "--sweeps/--no-sweeps",
+            help="Also write the 9 non-key 20 Hz scans between keyframes (sweeps/LIDAR_TOP).",
+        ),
+    ] = False,
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            "--overwrite",
+            help="Replace an earlier synthetic dataset of the same version in --out.",
+        ),
+    ] = False,
+) -> None:
+    """Make a synthetic Panoptic nuScenes dataset that the official devkit loads and scores.
+
+    A procedural city with traffic, seen by a simulated Velodyne HDL-32E on a driving ego car.
+
+    Writes the 13 nuScenes tables, lidarseg and panoptic labels, maps, keyframe scans and optional sweeps.
+    """
+    from lptpipe.data.synth import make_dataset
+
+    started = time.perf_counter()
+
+    def report(name: str, stats: dict) -> None:
+        typer.echo(
+            f"{name}: {stats['keyframes']} keyframes, {stats['instances']} objects, "
+            f"{stats['points_mean']:.0f} points per keyframe"
+        )
+
+    root = make_dataset(
+        out,
+        version=version.value,
+        seed=seed,
+        scenes=scenes,
+        keyframes=keyframes,
+        traffic=traffic.value,
+        sweeps=sweeps,
+        overwrite=overwrite,
+        progress=report,
+    )
+    typer.echo(f"wrote {version.value} to {root} in {time.perf_counter() - started:.1f} s")

@@ -1,0 +1,150 @@
+"""The synthetic Panoptic nuScenes world: `make_dataset` writes a complete nuScenes v1.0 dataset.
+
+A procedural city (streets.py, world.py) with traffic (actors.py) seen by a simulated HDL-32E (lidar.py)
+from an ego car driving its streets (route.py), labelled as Panoptic nuScenes does (labels.py) and
+written in the real layout (writer.py); scene.py runs one scene, naming.py derives names, tokens and
+timestamps from the seed. The official devkit loads and scores what this writes.
+
+Same arguments, byte-identical dataset. The dataset is built in a temporary folder beside `out` and
+moved into place when complete, so an interrupted run never leaves a dataset that looks finished.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+from lptpipe.errors import ConfigError, DatasetError
+
+log = logging.getLogger("lptpipe.synth")
+
+MARKER = "lptpipe_synth.json"
+MARKER_FORMAT = 1
+TRAFFIC = ("sparse", "normal", "dense")
+MAX_KEYFRAMES = 400
+
+
+def _our_entries(version: str) -> set[str]:
+    return {MARKER, "samples", "sweeps", "maps", "lidarseg", "panoptic", version}
+
+
+def _check_out(out: Path, version: str, overwrite: bool) -> bool:
+    """Whether `out` holds an earlier dataset that will be replaced; refuses anything else non-empty."""
+    if out.exists() and not out.is_dir():
+        raise DatasetError(out, "exists and is not a folder")
+    if not out.exists() or not any(out.iterdir()):
+        return False
+    marker = out / MARKER
+    if not marker.is_file():
+        raise DatasetError(
+            out, "folder is not empty and holds no lptpipe synthetic dataset; choose an empty or new folder"
+        )
+    try:
+        meta = json.loads(marker.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DatasetError(marker, f"unreadable marker of an earlier synthetic dataset ({e})") from e
+    if meta.get("version") != version:
+        raise DatasetError(out, f"holds a synthetic {meta.get('version')} dataset; refusing to mix it with {version}")
+    if not overwrite:
+        raise DatasetError(out, f"already holds a synthetic {version} dataset; pass --overwrite to replace it")
+    strangers = sorted(p.name for p in out.iterdir() if p.name not in _our_entries(version))
+    if strangers:
+        raise DatasetError(
+            out, f"holds files that synth did not write ({', '.join(strangers[:5])}); refusing to overwrite"
+        )
+    return True
+
+
+def _move_into_place(tmp: Path, out: Path, replace: bool) -> None:
+    """Swap the finished dataset in; the earlier one (when replaced) is removed only afterwards."""
+    if replace:
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        os.replace(out, old / "dataset")
+        os.replace(tmp, out)
+        shutil.rmtree(old)
+        return
+    if out.exists():
+        try:
+            out.rmdir()
+        except OSError as e:
+            raise DatasetError(out, "was filled by someone else while synth ran; the new dataset is discarded") from e
+    os.replace(tmp, out)
+
+
+def make_dataset(
+    out: Path,
+    *,
+    version: str = "v1.0-mini",
+    seed: int = 0,
+    scenes: int | None = None,
+    keyframes: int = 40,
+    traffic: str = "normal",
+    sweeps: bool = False,
+    overwrite: bool = False,
+    progress: Callable[[str, dict], None] | None = None,
+) -> Path:
+    """Write a synthetic nuScenes dataset of `version` under `out` and return the dataroot (= out).
+
+    scenes: how many scenes (None: all of the version's official list; see naming.py for which);
+    keyframes: 2 Hz keyframes per scene (1..400; real scenes have about 40); traffic: sparse, normal or
+    dense; sweeps: also write the 9 non-key 20 Hz scans between keyframes; overwrite: replace an
+    earlier synthetic dataset of the same version in `out`. progress(scene_name, stats) is called after
+    each scene.
+    """
+    from lptpipe.data.synth import naming
+    from lptpipe.data.synth.scene import SceneSpec, make_scene
+    from lptpipe.data.synth.writer import DatasetWriter
+
+    out = Path(out)
+    if traffic not in TRAFFIC:
+        raise ConfigError(f"unknown traffic {traffic!r}; choose one of {', '.join(TRAFFIC)}")
+    if not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    if not 1 <= keyframes <= MAX_KEYFRAMES:
+        raise ConfigError(f"keyframes must be between 1 and {MAX_KEYFRAMES}, got {keyframes}")
+    names = naming.scene_names(version, scenes)
+    replace = _check_out(out, version, overwrite)
+    labelled = version != "v1.0-test"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
+    except OSError as e:
+        raise DatasetError(out.parent, f"cannot create the dataset folder here ({e.strerror})") from e
+    try:
+        writer = DatasetWriter(tmp, version, labelled)
+        try:
+            for name in names:
+                spec = SceneSpec(
+                    name=name, seed=seed, keyframes=keyframes, traffic=traffic, sweeps=sweeps, labelled=labelled
+                )
+                stats = make_scene(spec, writer)
+                log.info("%s: %s", name, stats)
+                if progress is not None:
+                    progress(name, stats)
+            writer.finish()
+        finally:
+            writer.close()
+        meta = {
+            "format": MARKER_FORMAT,
+            "version": version,
+            "seed": seed,
+            "scenes": names,
+            "keyframes": keyframes,
+            "traffic": traffic,
+            "sweeps": sweeps,
+        }
+        (tmp / MARKER).write_text(json.dumps(meta, indent=1) + "\n")
+        os.chmod(tmp, 0o755)
+        _move_into_place(tmp, out, replace)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DatasetError(out, f"writing the dataset failed ({e})") from e
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out

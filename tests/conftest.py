@@ -1,0 +1,74 @@
+"""Fixtures shared by the whole test suite.
+
+- `_isolated_cache` (session, autouse): points LPTPIPE_CACHE at a session tmp dir, so no test reads or
+  writes the user's cache (the reader's table index lives there).
+- `mini_root` (session): a synthetic v1.0-mini dataset, made once per session with
+  lptpipe.data.synth.make_dataset(seed=0, keyframes=5, traffic="normal") under pytest's tmp dir:
+  the ten real mini scene names, 5 keyframes each, no sweeps, all 16 challenge classes in every
+  scene, panoptic and lidarseg labels. Returns the dataroot (Path). Read-only: never modify it.
+- `mini_reader` (session): NuScenesReader(mini_root, "v1.0-mini").
+- `broken_copy` (function): a callable; each call copies mini_root into a fresh tmp dir (JSON tables
+  copied, the big scan and label files hard-linked, or copied where links are impossible) and returns
+  the new dataroot. Break that copy freely. Rewrite a hard-linked file by replacing it (write a new file
+  and rename, or unlink first), never by writing into it, which would change the shared original.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from lptpipe.data.nuscenes import NuScenesReader
+
+MINI_FIXTURE = {"version": "v1.0-mini", "seed": 0, "keyframes": 5, "traffic": "normal"}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _isolated_cache(tmp_path_factory: pytest.TempPathFactory):
+    cache = tmp_path_factory.mktemp("lptpipe-cache")
+    old = os.environ.get("LPTPIPE_CACHE")
+    os.environ["LPTPIPE_CACHE"] = str(cache)
+    yield cache
+    if old is None:
+        os.environ.pop("LPTPIPE_CACHE", None)
+    else:
+        os.environ["LPTPIPE_CACHE"] = old
+
+
+@pytest.fixture(scope="session")
+def mini_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from lptpipe.data.synth import make_dataset
+
+    return make_dataset(tmp_path_factory.mktemp("synth") / "nuscenes", **MINI_FIXTURE)
+
+
+@pytest.fixture(scope="session")
+def mini_reader(mini_root: Path) -> NuScenesReader:
+    return NuScenesReader(mini_root, "v1.0-mini")
+
+
+def _link_or_copy(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+@pytest.fixture
+def broken_copy(mini_root: Path, tmp_path: Path) -> Callable[[], Path]:
+    counter = iter(range(1_000_000))
+
+    def make() -> Path:
+        dst = tmp_path / f"broken-{next(counter)}"
+        shutil.copytree(mini_root, dst, copy_function=_link_or_copy, ignore=shutil.ignore_patterns("*.json"))
+        for table in mini_root.rglob("*.json"):
+            target = dst / table.relative_to(mini_root)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(table, target)
+        return dst
+
+    return make
