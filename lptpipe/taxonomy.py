@@ -21,9 +21,9 @@ STUFF_CLASSES = tuple(range(11, 17))
 
 @dataclass(frozen=True)
 class Taxonomy:
-    general_names: tuple[str, ...]       # by general index 0..31
-    challenge_names: tuple[str, ...]     # by challenge id 0..16
-    general_to_challenge: np.ndarray     # (32,) uint8
+    general_names: tuple[str, ...]  # by general index 0..31
+    challenge_names: tuple[str, ...]  # by challenge id 0..16
+    general_to_challenge: np.ndarray  # (32,) uint8
     stuff_start_general_index: int
     min_stuff_challenge_id: int
 

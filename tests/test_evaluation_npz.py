@@ -7,7 +7,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from lptpipe.evaluation.npz import MissingKeyError, _read_simple, read_npz_array
+from lptpipe.data.npz import MissingKeyError, _read_simple, read_npz_array
 
 
 @pytest.mark.parametrize("array", [

@@ -120,6 +120,24 @@ def test_oracle_run_submits_a_valid_submission_the_devkit_scores_high(oracle_run
     assert scores["PQ"] >= 0.95 and scores["TQ"] >= 0.93 and scores["PAT"] >= 0.94, scores
 
 
+def test_eval_of_the_work_dir_equals_the_devkit_on_its_submission(oracle_run, mini_root, tmp_path):
+    results = tmp_path / "results"
+    assert cli("submit", "--work", oracle_run, "--split", "mini_val", "--out", results)[0] == 0
+    code, out = cli("eval", "--work", oracle_run, "--split", "mini_val", "--out", tmp_path / "work.json",
+                    "--no-progress")
+    assert code == 0, out
+    ours = json.loads((tmp_path / "work.json").read_text())
+    code, out = cli("eval", "--results", results, "--data", mini_root, "--version", "v1.0-mini", "--split",
+                    "mini_val", "--out", tmp_path / "results.json", "--no-progress")
+    assert code == 0, out
+    assert json.loads((tmp_path / "results.json").read_text()) == ours
+    reference = devkit_scores(mini_root, results, tmp_path / "devkit")
+    for key, value in reference.items():
+        assert ours["tracking"]["all"][key] == pytest.approx(value, abs=1e-9), key
+    code, out = cli("eval", "--work", oracle_run, "--split", "mini_train", "--no-progress")
+    assert code == 2 and "never run here" in out
+
+
 def test_labels_are_full_length_and_encode_classes_and_tracks(oracle_run, mini_reader):
     for scene in VAL:
         tokens = []

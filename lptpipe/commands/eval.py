@@ -7,17 +7,19 @@ from typing import Annotated
 
 import typer
 
-from lptpipe.errors import LptpipeError
+from lptpipe.errors import ConfigError, LptpipeError
 
-_DATA_HELP = "nuScenes dataset root (holds <version>/ tables and panoptic/<version>/ ground truth)."
-_VERSION_HELP = "Dataset version: v1.0-trainval or v1.0-mini (v1.0-test has no ground truth)."
+_DATA_HELP = "With --results: nuScenes dataset root (holds <version>/ tables and panoptic/<version>/ ground truth)."
+_VERSION_HELP = "With --results: dataset version, v1.0-trainval or v1.0-mini (v1.0-test has no ground truth)."
 _SPLIT_HELP = "Official split to score: val, mini_val, train, ... Every keyframe of every scene is scored."
 _RESULTS_HELP = "Results folder: panoptic/<split>/<token>_panoptic.npz and <split>/submission.json."
 _TASK_HELP = ("tracking or segmentation. The task scored is the one submission.json names, as in the devkit "
               "and on the server; give --task to insist on one: a submission.json naming another is then an error.")
 _MIN_POINTS_HELP = ("Instances with fewer points are no FP/FN in PQ (and need more than this many for LSTQ and TQ). "
                     "15, the devkit's default and the challenge's value.")
-_OUT_HELP = "Where to write the metrics JSON (the devkit's <task>-result.json structure)."
+_OUT_HELP = ("Where to write the metrics JSON (the devkit's <task>-result.json structure). "
+             "Default with --work: <work>/metrics-<split>-<task>.json.")
+_WORK_HELP = "A pipeline work dir (lptpipe run): score its finished labels directly, without a submission."
 _PROGRESS_HELP = "Show a progress bar on stderr."
 
 
@@ -38,25 +40,28 @@ class InvalidSubmissionError(LptpipeError):
 
 
 def eval_command(
-    data: Annotated[Path, typer.Option("--data", help=_DATA_HELP)],
-    results: Annotated[Path, typer.Option("--results", help=_RESULTS_HELP)],
-    out: Annotated[Path, typer.Option("--out", help=_OUT_HELP)],
-    version: Annotated[str, typer.Option("--version", help=_VERSION_HELP)] = "v1.0-trainval",
+    results: Annotated[Path | None, typer.Option("--results", help=_RESULTS_HELP)] = None,
+    work: Annotated[Path | None, typer.Option("--work", help=_WORK_HELP)] = None,
+    data: Annotated[Path | None, typer.Option("--data", help=_DATA_HELP)] = None,
+    version: Annotated[str | None, typer.Option("--version", help=_VERSION_HELP)] = None,
     split: Annotated[str, typer.Option("--split", help=_SPLIT_HELP)] = "val",
     task: Annotated[str | None, typer.Option("--task", help=_TASK_HELP)] = None,
     min_inst_points: Annotated[int, typer.Option("--min-inst-points", min=0, help=_MIN_POINTS_HELP)] = 15,
+    out: Annotated[Path | None, typer.Option("--out", help=_OUT_HELP)] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help=_PROGRESS_HELP)] = True,
 ) -> None:
-    """Score a Panoptic nuScenes submission exactly as the official devkit does, and faster.
+    """Score a Panoptic nuScenes submission, or a pipeline run, exactly as the official devkit does, and faster.
 
-    The numbers and the JSON layout are those of nuscenes-devkit 1.2.0
-    (python -m nuscenes.eval.panoptic.evaluate): "segmentation" with PQ, SQ,
-    RQ, mIoU, PQ-dagger and per-class PQ/SQ/RQ/IoU, and for tracking also
-    "tracking" with PAT, PQ, TQ, PTQ, sPTQ, LSTQ, S_assoc, MOTSA, sMOTSA,
-    MOTSP, PTQ-dagger and per-class PTQ/sPTQ/IoU. The submission is first
-    checked as a whole (`lptpipe validate-submission`); if anything is wrong,
-    every problem is listed and nothing is scored (exit 2). Writes --out and
-    prints a per-class table in percent.
+    The numbers and the JSON layout are those of nuscenes-devkit 1.2.0 (python -m
+    nuscenes.eval.panoptic.evaluate): "segmentation" with PQ, SQ, RQ, mIoU, PQ-dagger and per-class
+    PQ/SQ/RQ/IoU, and for tracking also "tracking" with PAT, PQ, TQ, PTQ, sPTQ, LSTQ, S_assoc, MOTSA,
+    sMOTSA, MOTSP, PTQ-dagger and per-class PTQ/sPTQ/IoU.
+
+    With --results (and --data, --version, --out) a submission folder is checked as a whole first
+    (`lptpipe validate-submission`); if anything is wrong, every problem is listed and nothing is
+    scored (exit 2). With --work the labels of a finished `lptpipe run` are scored directly, without
+    writing a submission; the dataset is the one the run used. Writes the metrics JSON and prints a
+    per-class table in percent.
     """
     import json
 
@@ -69,21 +74,44 @@ def eval_command(
 
     if task is not None:
         check_task(task)
-    reader = NuScenesReader(data, version)
-    problems = validate_submission(results, reader, split, task=task)
-    if problems:
-        raise InvalidSubmissionError(results, problems)
-    # The validator has checked that submission.json exists and names a valid task.
-    with open(submission_json_path(results, split)) as f:
-        scored_task = json.load(f)["meta"]["task"]
+    if (results is None) == (work is None):
+        raise ConfigError("give either --results (a submission folder) or --work (a pipeline work dir)")
+    if results is not None:
+        if data is None or version is None or out is None:
+            raise ConfigError("--results needs --data, --version and --out")
+        reader = NuScenesReader(data, version)
+        problems = validate_submission(results, reader, split, task=task)
+        if problems:
+            raise InvalidSubmissionError(results, problems)
+        # The validator has checked that submission.json exists and names a valid task.
+        with open(submission_json_path(results, split)) as f:
+            scored_task = json.load(f)["meta"]["task"]
+        predictions = SubmissionFolder(results, split)
+        source = str(results)
+    else:
+        from lptpipe.workdir import WorkDirPredictions, load_settings
 
-    metrics = evaluate(reader, split, SubmissionFolder(results, split), task=scored_task,
-                       min_inst_points=min_inst_points, progress=progress)
+        if data is not None or version is not None:
+            raise ConfigError("--work scores the dataset its run used: leave out --data and --version")
+        settings = load_settings(work)
+        reader = NuScenesReader(settings.dataroot, settings.version)
+        version = settings.version
+        scenes = reader.split_scene_names(split)
+        not_run = [s for s in scenes if s not in settings.scenes]
+        if not_run:
+            raise ConfigError(f"{work}: {len(not_run)} scene(s) of {split} were never run here: {', '.join(not_run)}")
+        predictions = WorkDirPredictions(work, reader, scenes)
+        scored_task = task or "tracking"
+        out = out if out is not None else Path(work) / f"metrics-{split}-{scored_task}.json"
+        source = str(work)
+
+    metrics = evaluate(reader, split, predictions, task=scored_task, min_inst_points=min_inst_points,
+                       progress=progress)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     with open(tmp, "w") as f:
         json.dump(metrics, f, indent=2)
     tmp.replace(out)
     typer.echo(render_table(metrics, title=f"Panoptic nuScenes {scored_task}, {version} {split}, "
-                                          f"min_inst_points {min_inst_points}: {results}"))
+                                          f"min_inst_points {min_inst_points}: {source}"))
     typer.echo(f"metrics written to {out}")

@@ -13,6 +13,8 @@ import hashlib
 import json
 import logging
 import os
+import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from lptpipe.data.npz import MissingKeyError, read_npz_array
 from lptpipe.errors import DatasetError
 from lptpipe.geometry.transforms import make_transform
 from lptpipe.manifests import official_splits
@@ -37,8 +40,15 @@ _FIELDS: dict[str, tuple[str, ...]] = {
     "scene": ("token", "name", "first_sample_token", "last_sample_token", "nbr_samples"),
     "sample": ("token", "timestamp", "scene_token", "prev", "next"),
     "sample_data": (
-        "token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "filename",
-        "timestamp", "is_key_frame", "prev", "next",
+        "token",
+        "sample_token",
+        "ego_pose_token",
+        "calibrated_sensor_token",
+        "filename",
+        "timestamp",
+        "is_key_frame",
+        "prev",
+        "next",
     ),
     "ego_pose": ("token", "translation", "rotation"),
     "calibrated_sensor": ("token", "sensor_token", "translation", "rotation"),
@@ -90,7 +100,9 @@ class Scan:
     def load_panoptic(self, num_points: int | None = None) -> np.ndarray:
         """Panoptic ground truth (uint16, general class * 1000 + instance), checked against the scan length."""
         if self.panoptic_path is None:
-            raise DatasetError(self.path, f"scan {self.token} has no panoptic label record (test split, or panoptic.json missing)")
+            raise DatasetError(
+                self.path, f"scan {self.token} has no panoptic label record (test split, or panoptic.json missing)"
+            )
         if num_points is None:
             num_points = scan_point_count(self.path)
         return read_panoptic(self.panoptic_path, num_points)
@@ -150,13 +162,12 @@ def read_points(path: Path) -> PointCloud:
 def read_panoptic(path: Path, num_points: int) -> np.ndarray:
     """A panoptic .npz: key 'data', uint16, one label per point of its scan."""
     try:
-        with np.load(path, allow_pickle=False) as npz:
-            if "data" not in npz.files:
-                raise DatasetError(path, f"no array under key 'data' (keys: {', '.join(npz.files) or 'none'})")
-            labels = npz["data"]
+        labels = read_npz_array(path, "data")
+    except MissingKeyError as e:
+        raise DatasetError(path, f"no array under key 'data' (keys: {', '.join(e.keys) or 'none'})") from e
     except FileNotFoundError as e:
         raise DatasetError(path, "panoptic label file not found") from e
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
         raise DatasetError(path, f"not a readable .npz file ({e})") from e
     if labels.ndim != 1:
         raise DatasetError(path, f"labels must be 1-D, got shape {labels.shape}")
@@ -225,7 +236,9 @@ def _safe_join(root: Path, relative: str, table: Path, token: str) -> Path:
     try:
         full.resolve().relative_to(root.resolve())
     except ValueError as e:
-        raise DatasetError(table, f"record {token}: file name {relative!r} resolves outside the dataset root; refused") from e
+        raise DatasetError(
+            table, f"record {token}: file name {relative!r} resolves outside the dataset root; refused"
+        ) from e
     return full
 
 
@@ -267,7 +280,10 @@ def _build_index(dataroot: Path, version: str) -> dict[str, Any]:
 
     for cs in calib.values():
         if cs["sensor_token"] not in sensors:
-            raise DatasetError(paths["calibrated_sensor"], f"record {cs['token']} points to sensor {cs['sensor_token']} that is not in sensor.json")
+            raise DatasetError(
+                paths["calibrated_sensor"],
+                f"record {cs['token']} points to sensor {cs['sensor_token']} that is not in sensor.json",
+            )
     lidar_calib = {tok for tok, cs in calib.items() if sensors[cs["sensor_token"]]["channel"] == LIDAR_CHANNEL}
 
     lidar: dict[str, dict[str, Any]] = {}
@@ -275,13 +291,20 @@ def _build_index(dataroot: Path, version: str) -> dict[str, Any]:
     for sd in tables["sample_data"]:
         cs_tok = sd["calibrated_sensor_token"]
         if cs_tok not in calib:
-            raise DatasetError(sd_path, f"record {sd['token']} points to calibrated_sensor {cs_tok} that is not in calibrated_sensor.json")
+            raise DatasetError(
+                sd_path,
+                f"record {sd['token']} points to calibrated_sensor {cs_tok} that is not in calibrated_sensor.json",
+            )
         if cs_tok not in lidar_calib:
             continue
         if sd["ego_pose_token"] not in poses:
-            raise DatasetError(sd_path, f"record {sd['token']} points to ego_pose {sd['ego_pose_token']} that is not in ego_pose.json")
+            raise DatasetError(
+                sd_path, f"record {sd['token']} points to ego_pose {sd['ego_pose_token']} that is not in ego_pose.json"
+            )
         if sd["sample_token"] not in samples:
-            raise DatasetError(sd_path, f"record {sd['token']} points to sample {sd['sample_token']} that is not in sample.json")
+            raise DatasetError(
+                sd_path, f"record {sd['token']} points to sample {sd['sample_token']} that is not in sample.json"
+            )
         _safe_join(dataroot, sd["filename"], sd_path, sd["token"])
         lidar[sd["token"]] = sd
 
@@ -290,7 +313,9 @@ def _build_index(dataroot: Path, version: str) -> dict[str, Any]:
         for rec in records:
             sd_tok = rec["sample_data_token"]
             if sd_tok not in lidar:
-                raise DatasetError(paths[name], f"record {rec['token']} points to sample_data {sd_tok} that is not a LIDAR_TOP record")
+                raise DatasetError(
+                    paths[name], f"record {rec['token']} points to sample_data {sd_tok} that is not a LIDAR_TOP record"
+                )
             _safe_join(dataroot, rec["filename"], paths[name], rec["token"])
             labels[name][sd_tok] = rec["filename"]
 
@@ -305,11 +330,17 @@ def _build_index(dataroot: Path, version: str) -> dict[str, Any]:
         cs = calib[sd["calibrated_sensor_token"]]
         ep = poses[sd["ego_pose_token"]]
         return {
-            "token": sd["token"], "sample_token": sd["sample_token"], "timestamp": int(sd["timestamp"]),
-            "is_key_frame": bool(sd["is_key_frame"]), "filename": sd["filename"],
-            "cs_t": list(cs["translation"]), "cs_q": list(cs["rotation"]),
-            "ep_t": list(ep["translation"]), "ep_q": list(ep["rotation"]),
-            "panoptic": labels["panoptic"].get(sd["token"]), "lidarseg": labels["lidarseg"].get(sd["token"]),
+            "token": sd["token"],
+            "sample_token": sd["sample_token"],
+            "timestamp": int(sd["timestamp"]),
+            "is_key_frame": bool(sd["is_key_frame"]),
+            "filename": sd["filename"],
+            "cs_t": list(cs["translation"]),
+            "cs_q": list(cs["rotation"]),
+            "ep_t": list(ep["translation"]),
+            "ep_q": list(ep["rotation"]),
+            "panoptic": labels["panoptic"].get(sd["token"]),
+            "lidarseg": labels["lidarseg"].get(sd["token"]),
         }
 
     scene_index: dict[str, Any] = {}
@@ -331,13 +362,17 @@ def _build_index(dataroot: Path, version: str) -> dict[str, Any]:
             if smp["scene_token"] != sc["token"]:
                 raise DatasetError(sample_path, f"scene {name}: sample {tok} belongs to scene {smp['scene_token']}")
             if tok not in keyframe_of_sample:
-                raise DatasetError(sd_path, f"scene {name}: keyframe {len(keyframes)} (sample {tok}) has no LIDAR_TOP keyframe record")
+                raise DatasetError(
+                    sd_path, f"scene {name}: keyframe {len(keyframes)} (sample {tok}) has no LIDAR_TOP keyframe record"
+                )
             keyframes.append(keyframe_of_sample[tok])
             if tok == sc["last_sample_token"]:
                 break
             tok = smp["next"]
         else:
-            raise DatasetError(sample_path, f"scene {name}: the sample chain ends before last_sample_token {sc['last_sample_token']}")
+            raise DatasetError(
+                sample_path, f"scene {name}: the sample chain ends before last_sample_token {sc['last_sample_token']}"
+            )
         # Sweeps: follow the sensor chain backwards from each keyframe to the previous keyframe.
         sweeps: list[list[dict[str, Any]]] = []
         for kf in keyframes:
@@ -345,7 +380,9 @@ def _build_index(dataroot: Path, version: str) -> dict[str, Any]:
             prev = lidar[kf]["prev"]
             while prev:
                 if prev not in lidar:
-                    raise DatasetError(sd_path, f"scene {name}: record {kf} has prev {prev} that is not a LIDAR_TOP record")
+                    raise DatasetError(
+                        sd_path, f"scene {name}: record {kf} has prev {prev} that is not a LIDAR_TOP record"
+                    )
                 rec = lidar[prev]
                 if rec["is_key_frame"]:
                     break
@@ -359,7 +396,9 @@ def _build_index(dataroot: Path, version: str) -> dict[str, Any]:
         }
     for smp in samples.values():
         if smp["scene_token"] not in scene_tokens:
-            raise DatasetError(sample_path, f"sample {smp['token']} points to scene {smp['scene_token']} that is not in scene.json")
+            raise DatasetError(
+                sample_path, f"sample {smp['token']} points to scene {smp['scene_token']} that is not in scene.json"
+            )
 
     return {
         "format": INDEX_FORMAT,
@@ -436,7 +475,10 @@ class NuScenesReader:
         """The scenes of an official split that this version holds, in the devkit's evaluation order."""
         splits = official_splits()
         if split not in splits:
-            raise DatasetError(self.dataroot / self.version, f"unknown split {split!r}; the official splits are {', '.join(sorted(splits))}")
+            raise DatasetError(
+                self.dataroot / self.version,
+                f"unknown split {split!r}; the official splits are {', '.join(sorted(splits))}",
+            )
         present = set(self._index["scenes"])
         names = [s for s in splits[split] if s in present]
         if not names:

@@ -15,6 +15,7 @@ their distinct values, not per point), so val's 6,019 files take seconds.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import zipfile
@@ -25,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from lptpipe.data.npz import read_single_array_npz
 from lptpipe.data.nuscenes import NuScenesReader, scan_point_count
 from lptpipe.errors import DatasetError
 from lptpipe.submission.labels import label_value_problems
@@ -216,23 +218,27 @@ def _check_keyframe(path: Path, keyframe: ExpectedKeyframe) -> list[Problem]:
 def check_panoptic_file(path: Path, num_points: int | None) -> list[tuple[str, str]]:
     """(kind, message) for everything wrong with one keyframe file; num_points None skips the length."""
     try:
-        with open(path, "rb") as f:
-            head = f.read(6)
+        raw = Path(path).read_bytes()
     except OSError as e:
         return [("unreadable file", f"cannot read ({e})")]
-    if head.startswith(_NPY_MAGIC):
+    if raw.startswith(_NPY_MAGIC):
         return [("unreadable file", "a bare .npy array, not an .npz archive; the devkit fails (no key 'data')")]
-    if not head.startswith(_ZIP_MAGIC):
+    if not raw.startswith(_ZIP_MAGIC):
         return [("unreadable file", "not an .npz (zip) archive; the devkit fails to load it")]
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            keys = list(npz.files)
-            if NPZ_KEY not in keys:
-                shown = ", ".join(map(repr, keys)) or "none"
-                return [("wrong key", f"no array under key 'data' (keys: {shown}); the devkit fails (KeyError)")]
-            data = npz[NPZ_KEY]
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as e:
-        return [("unreadable file", f"cannot decode ({type(e).__name__}: {e}); the devkit fails to load it")]
+    # The common case, a file as np.savez_compressed writes it, decodes without zipfile; anything else
+    # goes through np.load, which decides what is readable exactly as the devkit's loader does.
+    data = read_single_array_npz(raw, NPZ_KEY)
+    keys = [NPZ_KEY]
+    if data is None:
+        try:
+            with np.load(io.BytesIO(raw), allow_pickle=False) as npz:
+                keys = list(npz.files)
+                if NPZ_KEY not in keys:
+                    shown = ", ".join(map(repr, keys)) or "none"
+                    return [("wrong key", f"no array under key 'data' (keys: {shown}); the devkit fails (KeyError)")]
+                data = npz[NPZ_KEY]
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as e:
+            return [("unreadable file", f"cannot decode ({type(e).__name__}: {e}); the devkit fails to load it")]
 
     problems: list[tuple[str, str]] = []
     if len(keys) > 1:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 _LOCAL_HEADER = struct.Struct("<4sHHHHHIIIHH")  # signature .. extra length: 30 bytes
+_END_RECORD = struct.Struct("<4sHHHHIIH")  # end of central directory, without its comment: 22 bytes
 _NPY_MAGIC = b"\x93NUMPY"
 _DEFLATED = 8
 _FLAG_ENCRYPTED = 0x1
@@ -46,6 +47,20 @@ def read_npz_array(path: Path, key: str) -> np.ndarray:
         return npz[key]
 
 
+def read_single_array_npz(raw: bytes, key: str) -> np.ndarray | None:
+    """The array of an archive that holds exactly one entry, `<key>.npy`, in the simple shape; else None.
+
+    For checks that must also know that nothing else is in the archive (a submission file holds 'data'
+    only): None means "use np.load and look", never "invalid".
+    """
+    if len(raw) < _END_RECORD.size:
+        return None
+    sig, _, _, entries_here, entries, _, _, comment_len = _END_RECORD.unpack_from(raw, len(raw) - _END_RECORD.size)
+    if sig != b"PK\x05\x06" or comment_len != 0 or entries_here != 1 or entries != 1:
+        return None
+    return _read_simple(raw, key)
+
+
 def _read_simple(raw: bytes, key: str) -> np.ndarray | None:
     if len(raw) < _LOCAL_HEADER.size:
         return None
@@ -53,11 +68,11 @@ def _read_simple(raw: bytes, key: str) -> np.ndarray | None:
     if sig != b"PK\x03\x04" or method != _DEFLATED or flags & (_FLAG_ENCRYPTED | _FLAG_DATA_DESCRIPTOR):
         return None
     start = _LOCAL_HEADER.size
-    if raw[start:start + name_len] != f"{key}.npy".encode():
+    if raw[start : start + name_len] != f"{key}.npy".encode():
         return None
     inflater = zlib.decompressobj(-zlib.MAX_WBITS)
     try:
-        payload = inflater.decompress(memoryview(raw)[start + name_len + extra_len:])
+        payload = inflater.decompress(memoryview(raw)[start + name_len + extra_len :])
     except zlib.error:
         return None
     if not inflater.eof or zlib.crc32(payload) != crc:
@@ -76,7 +91,7 @@ def _parse_npy(payload: bytes) -> np.ndarray | None:
     else:
         return None
     try:
-        header = ast.literal_eval(payload[offset:offset + header_len].decode("latin1"))
+        header = ast.literal_eval(payload[offset : offset + header_len].decode("latin1"))
         if not isinstance(header, dict):
             return None
         dtype = np.lib.format.descr_to_dtype(header["descr"])
