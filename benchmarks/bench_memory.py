@@ -1,7 +1,8 @@
 """Peak memory of a scene run does not grow with the scene's length.
 
 Makes one synthetic scene of 40 and one of 200 keyframes, runs the whole pipeline (oracle backend)
-on each in a fresh process, and compares the processes' peak RSS. Every stage streams one triplet at
+on each in a fresh process (after a warm-up run that fills the numba cache), and compares the
+processes' peak RSS. Every stage streams one triplet at
 a time, so the two peaks should be within 10 % of each other.
 
     python benchmarks/bench_memory.py [--keyframes 40 200] [--out /tmp/lptpipe-bench-memory]
@@ -49,6 +50,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="lptpipe-bench-memory-"))
+    # A first short run compiles and caches the numba kernels, so that neither measured process pays
+    # the compiler's memory (a constant of about 150 MB, whatever the scene's length).
+    measure(2, out)
     rows = []
     for k in args.keyframes:
         t0 = time.perf_counter()

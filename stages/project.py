@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from lptpipe.geometry.projection import ProjectionParams, project_points
+from lptpipe.geometry.projection import ProjectionParams, project_pixels
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.stage import Stage, StageContext
@@ -58,7 +58,7 @@ def run(ctx: StageContext) -> None:
     ):
         for group in ctx.progress(src.iter_row_groups(), total=src.num_row_groups, desc=f"{ctx.scene} project"):
             points, valid = points_of(group)
-            proj = project_points(points, valid, params)
+            proj = project_pixels(points, valid, params)
             ranges = np.where(proj.rows >= 0, proj.ranges, 0.0).astype(np.float32)
             out.write(
                 {

@@ -1,0 +1,390 @@
+"""Spherical projection of a LiDAR cloud to a range image, one function per step (RangeNet++ laserscan style).
+
+Frame and image conventions (nuScenes LIDAR_TOP, which is mounted with a yaw of -90 degrees):
+- Points are in the LiDAR sensor frame: +y points forward from the car, +x to its right, +z up.
+- Row: the elevation angle pitch = atan2(z, sqrt(x^2 + y^2)) over the field of view [fov_down, fov_up]:
+  row = floor((fov_up - pitch) / (fov_up - fov_down) * height). Row 0 is the top of the image (fov_up),
+  row height-1 the bottom (fov_down). Points above or below the field of view are clamped into the first
+  or last row, as RangeNet++ does.
+- Column: the azimuth phi = atan2(x, y), clockwise seen from above, 0 straight ahead, +90 degrees to the
+  right: col = floor((phi / pi + 1) / 2 * width). Forward is the centre column width/2, the right side
+  is at 3/4 of the width, the left at 1/4, straight behind at the two edges: the picture a viewer facing
+  forward sees (RangeNet++'s layout, with nuScenes' forward axis +y in place of KITTI's +x).
+- Both are floored, then clamped into the image.
+- Invalid points (valid False, or a range that is not finite: a NaN or infinite coordinate, or one beyond
+  1.8e19 m whose square overflows float32) get row = col = -1 (EMPTY_POINT).
+  They are never written into the image, and their `kept` flag is False.
+- Each pixel keeps its closest point; an exact range tie goes to the lower point index.
+
+Ranges and angles are computed in float32, the precision the points are stored in, with numpy ufuncs
+(vectorised); the binning into pixels runs in float64 and the per-pixel scatter in numba. The results
+are exactly those of the sort-based RangeNet++ procedure (benchmarks/reference_geometry.py) on the
+same machine (numpy's vectorised arctan2 may differ in the last bit between CPUs).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from lptpipe.errors import ConfigError
+
+EMPTY_POINT = -1  # pixel_point value of a pixel no point fell into; rows/cols value of an invalid point
+EMPTY_RANGE = -1.0  # range channel value of an empty pixel (its other channels hold 0)
+CHANNELS = ("range", "intensity", "x", "y", "z")  # order of the range image channels
+
+
+@dataclass(frozen=True)
+class ProjectionParams:
+    """The [project] parameters of manifests/stages.toml: image size and vertical field of view."""
+
+    height: int
+    width: int
+    fov_up_deg: float
+    fov_down_deg: float
+
+    def __post_init__(self) -> None:
+        for name in ("height", "width"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                raise ConfigError(f"project.{name} must be a positive integer, got {value!r}")
+        for name in ("fov_up_deg", "fov_down_deg"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not -90.0 <= value <= 90.0:
+                raise ConfigError(f"project.{name} must be an angle in degrees within [-90, 90], got {value!r}")
+        if not self.fov_up_deg > self.fov_down_deg:
+            raise ConfigError(
+                f"project.fov_up_deg ({self.fov_up_deg}) must be above project.fov_down_deg ({self.fov_down_deg})"
+            )
+
+    @classmethod
+    def from_mapping(cls, section: Mapping[str, Any]) -> ProjectionParams:
+        """From the [project] section of stages.toml (after --set overrides); unknown or missing keys are errors."""
+        expected = ("height", "width", "fov_up_deg", "fov_down_deg")
+        unknown = sorted(set(section) - set(expected))
+        missing = [name for name in expected if name not in section]
+        if unknown:
+            raise ConfigError(f"unknown [project] parameter(s) {', '.join(unknown)}; expected {', '.join(expected)}")
+        if missing:
+            raise ConfigError(f"missing [project] parameter(s) {', '.join(missing)}")
+        return cls(**{name: section[name] for name in expected})
+
+
+# ------------------------------------------------------------------------------------------------
+# Per-point maths
+
+
+def _xyz_array(xyz: np.ndarray) -> np.ndarray:
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] < 3:
+        raise ValueError(f"expected points of shape (N, 3) or wider, got {xyz.shape}")
+    return xyz
+
+
+def _point_array(name: str, values: np.ndarray, n: int, dtype: type) -> np.ndarray:
+    values = np.asarray(values)
+    if values.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {values.shape}")
+    return np.ascontiguousarray(values, dtype=dtype)
+
+
+def _coordinates(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y, z as contiguous float32 columns (ufuncs run several times faster on them than on strided views)."""
+    xyz = _xyz_array(xyz)
+    x, y, z = (np.ascontiguousarray(xyz[:, i], dtype=np.float32) for i in range(3))
+    return x, y, z
+
+
+def _planar_squared(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore", over="ignore"):
+        return x * x + y * y
+
+
+def _ranges_of(planar_squared: np.ndarray, z: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.sqrt(planar_squared + z * z)
+
+
+def _angles_of(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, planar_squared: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    # atan2 rather than RangeNet's asin(z / r): a point at the origin gets an angle, not NaN.
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.arctan2(z, np.sqrt(planar_squared)), np.arctan2(x, y)
+
+
+def point_ranges(xyz: np.ndarray) -> np.ndarray:
+    """Euclidean range of every point, (N,) float32 (NaN or inf where a coordinate is)."""
+    x, y, z = _coordinates(xyz)
+    return _ranges_of(_planar_squared(x, y), z)
+
+
+def point_angles(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pitch, azimuth), each (N,) float32 radians: pitch = atan2(z, sqrt(x^2 + y^2)), azimuth = atan2(x, y)."""
+    x, y, z = _coordinates(xyz)
+    return _angles_of(x, y, z, _planar_squared(x, y))
+
+
+@njit(cache=True)
+def _bin_angles(valid, ranges, pitch, azimuth, height, width, fov_up, fov):
+    n = pitch.shape[0]
+    rows = np.empty(n, np.int32)
+    cols = np.empty(n, np.int32)
+    for i in range(n):
+        # A finite range means finite coordinates whose squares do not overflow float32.
+        if not (valid[i] and np.isfinite(ranges[i])):
+            rows[i] = -1
+            cols[i] = -1
+            continue
+        v = math.floor((fov_up - np.float64(pitch[i])) / fov * height)
+        u = math.floor(0.5 * (np.float64(azimuth[i]) / math.pi + 1.0) * width)
+        rows[i] = min(max(v, 0), height - 1)
+        cols[i] = min(max(u, 0), width - 1)
+    return rows, cols
+
+
+def _pixel_coordinates(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    planar_squared: np.ndarray,
+    ranges: np.ndarray,
+    valid: np.ndarray,
+    params: ProjectionParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    pitch, azimuth = _angles_of(x, y, z, planar_squared)
+    fov_up = math.radians(params.fov_up_deg)
+    fov = fov_up - math.radians(params.fov_down_deg)
+    return _bin_angles(valid, ranges, pitch, azimuth, int(params.height), int(params.width), fov_up, fov)
+
+
+def pixel_coordinates(
+    xyz: np.ndarray,
+    height: int,
+    width: int,
+    fov_up_deg: float,
+    fov_down_deg: float,
+    valid: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols), each (N,) int32, of every point; -1 for an invalid point (valid False, or a range that
+    is not finite: a coordinate NaN or infinite, or so large that its square overflows float32).
+
+    row = floor((fov_up - pitch) / (fov_up - fov_down) * height), col = floor((azimuth / pi + 1) / 2 * width),
+    evaluated in float64 and clamped into the image (the module docstring gives the frame: forward +y at
+    the centre column, row 0 at fov_up).
+    """
+    params = ProjectionParams(height, width, fov_up_deg, fov_down_deg)
+    x, y, z = _coordinates(xyz)
+    n = x.shape[0]
+    valid = np.ones(n, np.bool_) if valid is None else _point_array("valid", valid, n, np.bool_)
+    planar_squared = _planar_squared(x, y)
+    return _pixel_coordinates(x, y, z, planar_squared, _ranges_of(planar_squared, z), valid, params)
+
+
+# ------------------------------------------------------------------------------------------------
+# Per-pixel scatter and the image
+
+
+@njit(cache=True)
+def _scatter_closest(rows, cols, ranges, valid, pixel_point, holder_range):
+    """Writes each valid point into its pixel if it is strictly closer than the pixel's holder so far
+    (holder_range starts at +inf): points go in index order, so an exact tie keeps the lower index.
+    Returns the first valid point outside the image or with a range that is not finite, else -1."""
+    height, width = pixel_point.shape
+    for i in range(rows.shape[0]):
+        if not valid[i]:
+            continue
+        r = rows[i]
+        c = cols[i]
+        if r < 0 or r >= height or c < 0 or c >= width or not np.isfinite(ranges[i]):
+            return i
+        # Branch-free: whether a later point is closer is unpredictable, selects are cheaper than jumps.
+        # The holder's range is kept per pixel: twice as fast as looking it up through pixel_point.
+        held = holder_range[r, c]
+        closer = ranges[i] < held
+        holder_range[r, c] = ranges[i] if closer else held
+        pixel_point[r, c] = i if closer else pixel_point[r, c]
+    return -1
+
+
+@njit(cache=True)
+def _closest_point_scatter(rows, cols, ranges, valid, height, width):
+    pixel_point = np.full((height, width), -1, np.int32)
+    holder_range = np.full((height, width), np.inf, ranges.dtype)
+    bad = _scatter_closest(rows, cols, ranges, valid, pixel_point, holder_range)
+    kept = np.zeros(rows.shape[0], np.bool_)
+    for r in range(height):
+        for c in range(width):
+            if pixel_point[r, c] >= 0:
+                kept[pixel_point[r, c]] = True
+    return pixel_point, kept, bad
+
+
+def closest_point_image(
+    rows: np.ndarray, cols: np.ndarray, ranges: np.ndarray, valid: np.ndarray, height: int, width: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(pixel_point (height, width) int32, kept (N,) bool): the index of the closest point of each pixel.
+
+    pixel_point is -1 where no valid point falls. kept[i] is True when point i is the one its pixel holds.
+    An exact range tie goes to the lower point index. Points with valid False are skipped whatever their
+    rows/cols (-1 by convention); a valid point must lie inside the image and have a finite range.
+    O(N), no sorting: equal to writing the points in order of decreasing range (ties: decreasing index).
+    """
+    rows = np.asarray(rows)
+    if rows.ndim != 1:
+        raise ValueError(f"rows must be one-dimensional, got shape {rows.shape}")
+    n = rows.shape[0]
+    rows = _point_array("rows", rows, n, np.int32)
+    cols = _point_array("cols", cols, n, np.int32)
+    ranges = _point_array("ranges", ranges, n, np.asarray(ranges).dtype)
+    valid = _point_array("valid", valid, n, np.bool_)
+    pixel_point, kept, bad = _closest_point_scatter(rows, cols, ranges, valid, int(height), int(width))
+    if bad >= 0:
+        raise ValueError(
+            f"point {bad} is marked valid but its pixel ({rows[bad]}, {cols[bad]}) is outside the "
+            f"{height} x {width} image or its range ({ranges[bad]}) is not finite"
+        )
+    return pixel_point, kept
+
+
+def pixel_mask(pixel_point: np.ndarray) -> np.ndarray:
+    """(H, W) bool: True where a point was written (unlike RangeNet++'s proj_idx > 0, point 0 counts)."""
+    return np.asarray(pixel_point) >= 0
+
+
+@njit(cache=True)
+def _finish_pixels(points, pixel_point, image, kept):
+    """The pass over the pixels after the scatter, with channel 0 (range) of filled pixels already written:
+    marks each holder kept, writes its intensity and xyz, and gives empty pixels range -1 (the other
+    channels of an empty pixel stay 0)."""
+    height, width = pixel_point.shape
+    for r in range(height):
+        for c in range(width):
+            p = pixel_point[r, c]
+            if p < 0:
+                image[0, r, c] = -1.0
+            else:
+                kept[p] = True
+                image[1, r, c] = points[p, 3]
+                image[2, r, c] = points[p, 0]
+                image[3, r, c] = points[p, 1]
+                image[4, r, c] = points[p, 2]
+
+
+@njit(cache=True)
+def _gather_channels(points, ranges, pixel_point):
+    height, width = pixel_point.shape
+    image = np.zeros((5, height, width), np.float32)
+    for r in range(height):
+        for c in range(width):
+            if pixel_point[r, c] >= 0:
+                image[0, r, c] = ranges[pixel_point[r, c]]
+    _finish_pixels(points, pixel_point, image, np.zeros(points.shape[0], np.bool_))
+    return image
+
+
+@njit(cache=True)
+def _project_into(rows, cols, ranges, valid, points, pixel_point, kept, image):
+    """closest_point_image and range_image in one go, into zeroed outputs (pixel_point all -1): the
+    image's range channel serves as the scatter's holder range, so no second gather of the ranges."""
+    image[0] = np.inf
+    bad = _scatter_closest(rows, cols, ranges, valid, pixel_point, image[0])
+    _finish_pixels(points, pixel_point, image, kept)
+    return bad
+
+
+def range_image(points: np.ndarray, pixel_point: np.ndarray, ranges: np.ndarray | None = None) -> np.ndarray:
+    """(5, H, W) float32 image, channels [range, intensity, x, y, z] (CHANNELS) of each pixel's point.
+
+    An empty pixel holds range -1 (EMPTY_RANGE) and 0 in the four other channels. Values are raw (metres,
+    intensity as stored, 0..255 in nuScenes); normalisation belongs to the model. `ranges` (N,) defaults
+    to point_ranges(points).
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 4:
+        raise ValueError(f"expected points of shape (N, 4) or wider [x, y, z, intensity, ...], got {points.shape}")
+    pixel_point = np.ascontiguousarray(pixel_point, dtype=np.int32)
+    if pixel_point.ndim != 2:
+        raise ValueError(f"pixel_point must be an (H, W) image, got shape {pixel_point.shape}")
+    n = points.shape[0]
+    if pixel_point.max(initial=-1) >= n:
+        raise ValueError(f"pixel_point refers to point {pixel_point.max()} but there are {n} points")
+    ranges = point_ranges(points) if ranges is None else _point_array("ranges", ranges, n, np.float32)
+    return _gather_channels(np.ascontiguousarray(points, dtype=np.float32), ranges, pixel_point)
+
+
+# ------------------------------------------------------------------------------------------------
+# All steps at once
+
+
+@dataclass(frozen=True, eq=False)
+class Projection:
+    """Everything the project stage records about one cloud, in the cloud's point order."""
+
+    rows: np.ndarray  # (N,) int32, -1 for an invalid point
+    cols: np.ndarray  # (N,) int32, -1 for an invalid point
+    ranges: np.ndarray  # (N,) float32, every point, invalid ones included (NaN/inf if a coordinate is)
+    pixel_point: np.ndarray  # (H, W) int32, the point each pixel keeps, -1 where empty
+    kept: np.ndarray  # (N,) bool, True for the point its pixel keeps
+    image: np.ndarray  # (5, H, W) float32, CHANNELS; empty pixels: range -1, the other channels 0
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool, True where a point was written."""
+        return pixel_mask(self.pixel_point)
+
+
+def project_points(points: np.ndarray, valid: np.ndarray | None, params: ProjectionParams) -> Projection:
+    """Project an (N, >=4) cloud [x, y, z, intensity, ...] in the LiDAR frame; valid None means all valid.
+
+    A point whose range is not finite (see the module docstring) is invalid even where `valid` says True.
+    """
+    points = _xyz_array(points)
+    if points.shape[1] < 4:
+        raise ValueError(f"expected points of shape (N, 4) or wider [x, y, z, intensity, ...], got {points.shape}")
+    n = points.shape[0]
+    valid = np.ones(n, np.bool_) if valid is None else _point_array("valid", valid, n, np.bool_)
+    x, y, z = _coordinates(points)
+    planar_squared = _planar_squared(x, y)
+    ranges = _ranges_of(planar_squared, z)
+    rows, cols = _pixel_coordinates(x, y, z, planar_squared, ranges, valid, params)
+    # Outputs allocated by numpy, which asks for huge pages on large arrays: fewer page faults than numba's
+    # allocator (a third faster on a cold cache).
+    pixel_point = np.full((params.height, params.width), EMPTY_POINT, np.int32)
+    kept = np.zeros(n, np.bool_)
+    image = np.zeros((len(CHANNELS), params.height, params.width), np.float32)
+    bad = _project_into(rows, cols, ranges, rows >= 0, np.ascontiguousarray(points, dtype=np.float32),
+                        pixel_point, kept, image)
+    if bad >= 0:  # cannot happen: every point with a pixel has a finite range and lies inside the image
+        raise AssertionError(f"point {bad} was binned outside the image or with a range of {ranges[bad]}")
+    return Projection(rows=rows, cols=cols, ranges=ranges, pixel_point=pixel_point, kept=kept, image=image)
+
+
+@dataclass(frozen=True, eq=False)
+class PixelProjection:
+    """What the project stage records: each point's pixel and range, and whether its pixel keeps it."""
+
+    rows: np.ndarray  # (N,) int32, -1 for an invalid point
+    cols: np.ndarray  # (N,) int32, -1 for an invalid point
+    ranges: np.ndarray  # (N,) float32
+    pixel_point: np.ndarray  # (H, W) int32, -1 where empty
+    kept: np.ndarray  # (N,) bool
+
+
+def project_pixels(points: np.ndarray, valid: np.ndarray | None, params: ProjectionParams) -> PixelProjection:
+    """project_points without the 5-channel image: the project stage's work (infer builds the image
+    later from these outputs with range_image, so the stage never pays for an image it does not store)."""
+    points = _xyz_array(points)
+    n = points.shape[0]
+    valid = np.ones(n, np.bool_) if valid is None else _point_array("valid", valid, n, np.bool_)
+    x, y, z = _coordinates(points)
+    planar_squared = _planar_squared(x, y)
+    ranges = _ranges_of(planar_squared, z)
+    rows, cols = _pixel_coordinates(x, y, z, planar_squared, ranges, valid, params)
+    pixel_point, kept = closest_point_image(rows, cols, ranges, rows >= 0, params.height, params.width)
+    return PixelProjection(rows=rows, cols=cols, ranges=ranges, pixel_point=pixel_point, kept=kept)
