@@ -18,8 +18,11 @@ import tempfile
 import time
 from pathlib import Path
 
+# The peak is read from /proc/self/status (VmHWM: the high-water mark of this process's own memory map).
+# getrusage's ru_maxrss would not do: Linux carries it across fork and exec, so the child would report
+# the parent's size at fork time, and the parent has just made the synthetic scene in memory.
 CHILD = r"""
-import json, resource, sys, time
+import json, re, sys, time
 from pathlib import Path
 from lptpipe.workdir import RunSettings, execute, record_settings
 data, work = sys.argv[1], Path(sys.argv[2])
@@ -29,7 +32,9 @@ t0 = time.perf_counter()
 result = execute(work, settings, show_progress=False)
 seconds = time.perf_counter() - t0
 assert result.ok, result.summary()
-print(json.dumps({"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "seconds": seconds}))
+status = open("/proc/self/status").read()
+peak_kb = int(re.search(r"VmHWM:\s+(\d+) kB", status).group(1))
+print(json.dumps({"peak_rss_mb": peak_kb / 1024, "seconds": seconds}))
 """
 
 

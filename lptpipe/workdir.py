@@ -193,3 +193,28 @@ def execute(
         only_stage=only_stage,
         show_progress=show_progress,
     )
+
+
+def write_submission(
+    work_dir: Path,
+    reader: NuScenesReader,
+    scenes: Sequence[str],
+    results_dir: Path,
+    split: str,
+    task: str,
+    flags: Mapping[str, bool] | None = None,
+) -> Any:
+    """Write the challenge submission of `split` from the finished scenes of a work dir, then validate it.
+
+    Files of an earlier submission of the split that this one does not write are removed. Returns
+    (the writer's WrittenSubmission, the validator's problems: empty when the folder is valid).
+    """
+    from lptpipe.submission.validator import validate_submission
+    from lptpipe.submission.writer import SubmissionWriter
+
+    writer = SubmissionWriter(results_dir, split, task, flags)
+    for name in scenes:
+        for token, labels in iter_scene_labels(work_dir, reader, name):
+            writer.add(token, labels)
+    written = writer.finish(remove_stale=True)
+    return written, validate_submission(results_dir, reader, split, task=task)

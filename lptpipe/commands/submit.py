@@ -33,9 +33,7 @@ def submit(
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.submission.layout import check_task, parse_meta_overrides
     from lptpipe.submission.report import render_problems
-    from lptpipe.submission.validator import validate_submission
-    from lptpipe.submission.writer import SubmissionWriter
-    from lptpipe.workdir import IncompleteRunError, iter_scene_labels, load_settings, unfinished_scenes
+    from lptpipe.workdir import IncompleteRunError, load_settings, unfinished_scenes, write_submission
 
     check_task(task)
     flags = parse_meta_overrides(meta or [])
@@ -54,16 +52,11 @@ def submit(
             f"{work}: {len(missing)} scene(s) of {split} have not finished: {', '.join(missing)}; "
             f"see `lptpipe status --work {work}`"
         )
-    writer = SubmissionWriter(out, split, task, flags)
-    for name in scenes:
-        for token, labels in iter_scene_labels(work, reader, name):
-            writer.add(token, labels)
-    written = writer.finish(remove_stale=True)
+    written, problems = write_submission(work, reader, scenes, out, split, task, flags)
     if written.stale:
         typer.echo(
             f"removed {len(written.stale)} file(s) of an earlier submission that this one does not have", err=True
         )
-    problems = validate_submission(out, reader, split, task=task)
     if problems:
         typer.echo(render_problems(problems, out, split), err=True)
         raise typer.Exit(1)

@@ -1,0 +1,75 @@
+"""`lptpipe demo`: the whole method on the embedded default, from nothing to metrics."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def demo(
+    directory: Annotated[
+        Path, typer.Option("--dir", help="Where the dataset, work dir, submission and metrics go.")
+    ] = Path("lptpipe-demo"),
+    backend: Annotated[
+        str, typer.Option("--backend", help="'model' (the shipped network, or --checkpoint) or 'oracle'.")
+    ] = "model",
+    checkpoint: Annotated[
+        Path | None, typer.Option("--checkpoint", help="Model checkpoint; default: the shipped efficientlpt-lite.")
+    ] = None,
+    keyframes: Annotated[int, typer.Option("--keyframes", min=1, max=400, help="Keyframes per synthetic scene.")] = 40,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the synthetic dataset (the shipped model never saw 0).")] = 0,
+    jobs: Annotated[int, typer.Option("--jobs", min=1, help="Scenes processed in parallel.")] = 2,
+) -> None:
+    """Make the synthetic mini dataset if it is missing, run the pipeline on mini_val, write and validate
+    the challenge submission, and print the metrics (the official devkit's numbers, computed by lptpipe).
+
+    Everything lands under --dir: data/ (a synthetic nuScenes v1.0-mini dataset), work/ (the pipeline's
+    Parquet intermediates and manifests), results/ (the submission) and metrics.json. Running it again
+    reuses what is there and redoes only what changed.
+    """
+    import json
+
+    from lptpipe.data.nuscenes import NuScenesReader
+    from lptpipe.data.synth import make_dataset
+    from lptpipe.evaluation.evaluate import evaluate
+    from lptpipe.evaluation.table import render_table
+    from lptpipe.submission.report import render_problems
+    from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings, write_submission
+
+    data, work, results = directory / "data", directory / "work", directory / "results"
+    version, split = "v1.0-mini", "mini_val"
+    if (data / version).is_dir():
+        typer.echo(f"dataset: reusing {data}", err=True)
+    else:
+        typer.echo(f"dataset: making a synthetic {version} dataset in {data} (seed {seed}, {keyframes} keyframes)",
+                   err=True)
+        make_dataset(data, version=version, seed=seed, keyframes=keyframes)
+    reader = NuScenesReader(data, version)
+    scenes = reader.split_scene_names(split)
+    settings = RunSettings(
+        dataroot=str(data.resolve()),
+        version=version,
+        scenes=tuple(scenes),
+        overrides=(f"infer.backend={backend}",),
+        checkpoint=str(checkpoint.resolve()) if checkpoint else None,
+        jobs=jobs,
+    )
+    settings.params()
+    record_settings(work, settings)
+    result = execute(work, settings, scenes=scenes)
+    typer.echo(result.summary(), err=True)
+    if not result.ok:
+        raise typer.Exit(1)
+
+    _, problems = write_submission(work, reader, scenes, results, split, "tracking")
+    if problems:
+        typer.echo(render_problems(problems, results, split), err=True)
+        raise typer.Exit(1)
+    typer.echo(f"submission: {results} is valid ({sum(len(reader.scene(s)) for s in scenes)} keyframes)", err=True)
+
+    metrics = evaluate(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking")
+    (directory / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    typer.echo(render_table(metrics, title=f"lptpipe demo: {backend} backend on synthetic {split} ({directory})"))
+    typer.echo(f"metrics written to {directory / 'metrics.json'}")
