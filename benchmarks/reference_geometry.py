@@ -35,51 +35,6 @@ import torch.nn.functional as F
 # Projection, laserscan style
 
 
-def reference_project(
-    points: np.ndarray, valid: np.ndarray | None, height: int, width: int, fov_up_deg: float, fov_down_deg: float
-) -> dict[str, np.ndarray]:
-    """rows, cols, ranges, pixel_point, kept and the (5, H, W) [range, intensity, x, y, z] image."""
-    n = points.shape[0]
-    usable = np.ones(n, bool) if valid is None else valid.astype(bool).copy()
-
-    # float32 like the stored points (and like laserscan); contiguous copies, as lptpipe uses.
-    scan_x = points[:, 0].astype(np.float32)
-    scan_y = points[:, 1].astype(np.float32)
-    scan_z = points[:, 2].astype(np.float32)
-    with np.errstate(invalid="ignore", over="ignore"):
-        depth = np.sqrt(scan_x * scan_x + scan_y * scan_y + scan_z * scan_z)
-        pitch = np.arctan2(scan_z, np.sqrt(scan_x * scan_x + scan_y * scan_y)).astype(np.float64)
-        yaw = np.arctan2(scan_x, scan_y).astype(np.float64)
-    usable &= np.isfinite(depth)  # NaN or infinite coordinates, or squares beyond float32
-
-    fov_up = math.radians(fov_up_deg)
-    fov = fov_up - math.radians(fov_down_deg)
-    with np.errstate(invalid="ignore"):
-        proj_y = np.floor((fov_up - pitch) / fov * height)
-        proj_x = np.floor(0.5 * (yaw / math.pi + 1.0) * width)
-    proj_y = np.maximum(0, np.minimum(height - 1, proj_y))
-    proj_x = np.maximum(0, np.minimum(width - 1, proj_x))
-    proj_y = np.where(usable, proj_y, -1).astype(np.int32)
-    proj_x = np.where(usable, proj_x, -1).astype(np.int32)
-
-    indices = np.flatnonzero(usable)
-    order = indices[np.argsort(depth[indices], kind="stable")[::-1]]
-    rows, cols = proj_y[order], proj_x[order]
-
-    proj_idx = np.full((height, width), -1, dtype=np.int32)
-    proj_idx[rows, cols] = order
-    image = np.zeros((5, height, width), dtype=np.float32)
-    image[0] = -1.0
-    image[0, rows, cols] = depth[order]
-    image[1, rows, cols] = points[order, 3]
-    image[2, rows, cols] = points[order, 0]
-    image[3, rows, cols] = points[order, 1]
-    image[4, rows, cols] = points[order, 2]
-    kept = np.zeros(n, dtype=bool)
-    kept[proj_idx[proj_idx >= 0]] = True
-    return {"rows": proj_y, "cols": proj_x, "ranges": depth, "pixel_point": proj_idx, "kept": kept, "image": image}
-
-
 def reference_project_pixels(
     points: np.ndarray, valid: np.ndarray | None, height: int, width: int, fov_up_deg: float, fov_down_deg: float
 ) -> dict[str, np.ndarray]:
@@ -108,6 +63,27 @@ def reference_project_pixels(
     kept = np.zeros(n, dtype=bool)
     kept[proj_idx[proj_idx >= 0]] = True
     return {"rows": proj_y, "cols": proj_x, "ranges": depth, "pixel_point": proj_idx, "kept": kept}
+
+
+def reference_project(
+    points: np.ndarray, valid: np.ndarray | None, height: int, width: int, fov_up_deg: float, fov_down_deg: float
+) -> dict[str, np.ndarray]:
+    """rows, cols, ranges, pixel_point, kept and the (5, H, W) [range, intensity, x, y, z] image."""
+    out = reference_project_pixels(points, valid, height, width, fov_up_deg, fov_down_deg)
+    # RangeNet++ writes every channel in order of decreasing range, so the closest point of a pixel wins.
+    usable = out["rows"] >= 0
+    indices = np.flatnonzero(usable)
+    order = indices[np.argsort(out["ranges"][indices], kind="stable")[::-1]]
+    rows, cols = out["rows"][order], out["cols"][order]
+    image = np.zeros((5, height, width), dtype=np.float32)
+    image[0] = -1.0
+    image[0, rows, cols] = out["ranges"][order]
+    image[1, rows, cols] = points[order, 3]
+    image[2, rows, cols] = points[order, 0]
+    image[3, rows, cols] = points[order, 1]
+    image[4, rows, cols] = points[order, 2]
+    out["image"] = image
+    return out
 
 
 # ------------------------------------------------------------------------------------------------

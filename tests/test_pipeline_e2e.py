@@ -35,22 +35,14 @@ def cli(*args: str) -> tuple[int, str]:
     return result.exit_code, result.output
 
 
+def val_args(data: Path, work: Path) -> list[str]:
+    """`lptpipe run` on the mini_val scenes with the oracle backend, quietly."""
+    run = ["run", "--data", data, "--version", "v1.0-mini", "--split", "mini_val", "--work", work]
+    return [*run, "--backend", "oracle", "--quiet"]
+
+
 def run_val(data: Path, work: Path, *extra: str) -> tuple[int, str]:
-    return cli(
-        "run",
-        "--data",
-        data,
-        "--version",
-        "v1.0-mini",
-        "--split",
-        "mini_val",
-        "--work",
-        work,
-        "--backend",
-        "oracle",
-        "--quiet",
-        *extra,
-    )
+    return cli(*val_args(data, work), *extra)
 
 
 def devkit_scores(data: Path, results: Path, out: Path) -> dict:
@@ -305,21 +297,7 @@ def _lptpipe(*args: str, env: dict) -> subprocess.Popen:
 def test_sigkill_then_resume_gives_the_same_submission(kill_after, oracle_run, mini_root, tmp_path):
     env = dict(os.environ)
     work = tmp_path / "work"
-    proc = _lptpipe(
-        "run",
-        "--data",
-        mini_root,
-        "--version",
-        "v1.0-mini",
-        "--split",
-        "mini_val",
-        "--work",
-        work,
-        "--backend",
-        "oracle",
-        "--quiet",
-        env=env,
-    )
+    proc = _lptpipe(*val_args(mini_root, work), env=env)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
         if any(str(p).endswith(kill_after) for p in work.rglob("*")):
