@@ -8,6 +8,7 @@ Command modules import heavy libraries (torch, numba code) inside their function
 
 from __future__ import annotations
 
+import inspect
 import sys
 
 import typer
@@ -20,9 +21,40 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode="rich",
 )
 
+
+def _paragraphs(doc: str | None) -> str:
+    """A docstring as --help shows it best: the lines of each paragraph joined, paragraphs kept apart."""
+    text = inspect.cleandoc(doc or "")
+    return "\n\n".join(" ".join(p.split()) for p in text.split("\n\n"))
+
+
+def _register(name: str, command: object) -> None:
+    app.command(name, help=_paragraphs(command.__doc__))(command)
+
+
 # Commands, one module each (lptpipe/commands/<name>.py), registered in the order --help lists them.
+from lptpipe.commands import demo as _demo  # noqa: E402
+from lptpipe.commands import eval as _eval  # noqa: E402
+from lptpipe.commands import resume as _resume  # noqa: E402
+from lptpipe.commands import run as _run  # noqa: E402
+from lptpipe.commands import status as _status  # noqa: E402
+from lptpipe.commands import submit as _submit  # noqa: E402
+from lptpipe.commands import synth as _synth  # noqa: E402
+from lptpipe.commands import train as _train  # noqa: E402
+from lptpipe.commands import validate_submission as _validate_submission  # noqa: E402
+
+_register("demo", _demo.demo)
+_register("run", _run.run)
+_register("resume", _resume.resume)
+_register("status", _status.status)
+_register("submit", _submit.submit)
+_register("validate-submission", _validate_submission.validate_submission)
+_register("eval", _eval.eval_command)
+_register("synth", _synth.synth)
+_register("train", _train.train)
 
 
 def main() -> None:

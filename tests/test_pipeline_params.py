@@ -8,13 +8,22 @@ from lptpipe.errors import ConfigError
 from lptpipe.pipeline.params import apply_overrides, load_stage_defaults, split_override
 
 
+def _manifest_file() -> dict:
+    import tomllib
+
+    from lptpipe.manifests import manifests_dir
+
+    with open(manifests_dir() / "stages.toml", "rb") as f:
+        return tomllib.load(f)
+
+
 def test_defaults_come_from_the_stages_manifest_with_their_types():
     defaults = load_stage_defaults()
-    assert defaults["project"]["height"] == 32 and type(defaults["project"]["height"]) is int
-    assert defaults["project"]["fov_up_deg"] == pytest.approx(11.335)
+    on_disk = _manifest_file()
+    assert defaults == on_disk
+    assert type(defaults["project"]["height"]) is int and type(defaults["project"]["fov_up_deg"]) is float
     assert type(defaults["backproject"]["cutoff"]) is float
-    assert defaults["infer"]["autocast"] is False
-    assert defaults["infer"]["backend"] == "oracle"
+    assert type(defaults["infer"]["autocast"]) is bool and type(defaults["infer"]["backend"]) is str
     assert set(defaults) >= {"accumulate", "project", "infer", "backproject", "stitch"}
 
 
@@ -30,8 +39,9 @@ def test_overrides_take_the_type_of_the_default_and_leave_defaults_alone():
     assert params["infer"]["backend"] == "model"
     assert params["infer"]["seed"] == 4  # the later override wins
     assert params["stitch"]["iou_threshold"] == 0.5
-    assert params["project"]["height"] == 32  # untouched
-    assert defaults["project"]["width"] == 2048 and defaults["infer"]["autocast"] is False
+    on_disk = _manifest_file()
+    assert params["project"]["height"] == on_disk["project"]["height"]  # untouched
+    assert defaults == on_disk  # the defaults themselves are not changed
 
 
 @pytest.mark.parametrize(

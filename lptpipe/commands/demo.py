@@ -19,7 +19,9 @@ def demo(
         Path | None, typer.Option("--checkpoint", help="Model checkpoint; default: the shipped efficientlpt-lite.")
     ] = None,
     keyframes: Annotated[int, typer.Option("--keyframes", min=1, max=400, help="Keyframes per synthetic scene.")] = 40,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the synthetic dataset (the shipped model never saw 0).")] = 0,
+    seed: Annotated[
+        int, typer.Option("--seed", help="Seed of the synthetic dataset (the shipped model never saw 0).")
+    ] = 0,
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Scenes processed in parallel.")] = 2,
 ) -> None:
     """Make the synthetic mini dataset if it is missing, run the pipeline on mini_val, write and validate
@@ -43,8 +45,9 @@ def demo(
     if (data / version).is_dir():
         typer.echo(f"dataset: reusing {data}", err=True)
     else:
-        typer.echo(f"dataset: making a synthetic {version} dataset in {data} (seed {seed}, {keyframes} keyframes)",
-                   err=True)
+        typer.echo(
+            f"dataset: making a synthetic {version} dataset in {data} (seed {seed}, {keyframes} keyframes)", err=True
+        )
         make_dataset(data, version=version, seed=seed, keyframes=keyframes)
     reader = NuScenesReader(data, version)
     scenes = reader.split_scene_names(split)

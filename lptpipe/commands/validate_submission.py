@@ -7,7 +7,6 @@ from typing import Annotated
 
 import typer
 
-
 _RESULTS_HELP = "The results folder (holds panoptic/<split>/ and <split>/submission.json)."
 _DATA_HELP = "nuScenes dataset root; its tables say which keyframes are expected."
 _VERSION_HELP = "Dataset version: v1.0-trainval, v1.0-mini or v1.0-test."

@@ -15,8 +15,8 @@ from typing import Protocol
 
 import numpy as np
 
-from lptpipe.errors import LptpipeError
 from lptpipe.data.npz import MissingKeyError, read_npz_array
+from lptpipe.errors import LptpipeError
 from lptpipe.taxonomy import LABEL_DIVISOR, NUM_CHALLENGE_CLASSES
 
 MAX_LABEL = (NUM_CHALLENGE_CLASSES - 1) * LABEL_DIVISOR + LABEL_DIVISOR - 1  # 16999

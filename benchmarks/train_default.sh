@@ -1,0 +1,85 @@
+#!/usr/bin/env bash
+# The shipped default model, lptpipe/assets/efficientlpt-lite.safetensors: a synthetic trainval-style
+# training set, CPU training by the efficientlpt-lite protocol (manifests/training.toml), a size and load
+# check, and the score of the pipeline with that model on synthetic mini_val (the devkit's metrics).
+#
+#   benchmarks/train_default.sh                 # everything; run it again to resume an interrupted training
+#   ITERS=200 benchmarks/train_default.sh       # the same commands, a short run (a separate run folder)
+#
+# Seeds: the training world is seed 7; the evaluation world is the mini dataset of seed 0 (the one the
+# tests and benchmarks/oracle_ceiling.py use; seed 1 is kept for a second evaluation world). The training
+# run itself uses the protocol's seed (0) for the initialisation, data order and statistics sample.
+#
+# Environment (defaults in brackets):
+#   WORK [/tmp/lptpipe-train-default]   datasets, run folder, pipeline work dir, metrics
+#   SCENES [100]                        synthetic trainval scenes (~80 % land in train: ~3,200 triplets)
+#   DATA_SEED [7]                       world seed of the training set
+#   THREADS [1] WORKERS [1]             torch threads of the step, background batch loaders; on a 2-core
+#                                       machine shared with other work, 1 + 1 was ~8x faster than 2 + 0
+#   ITERS []                            override the protocol's 6000 iterations (short checks)
+#   INSTALL [1]                         copy the trained model to lptpipe/assets/ (0: only score it)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+WORK=${WORK:-/tmp/lptpipe-train-default}
+SCENES=${SCENES:-100}
+DATA_SEED=${DATA_SEED:-7}
+THREADS=${THREADS:-1}
+WORKERS=${WORKERS:-1}
+ITERS=${ITERS:-}
+INSTALL=${INSTALL:-1}
+PYTHON=${PYTHON:-python}
+lptpipe() { "$PYTHON" -m lptpipe.cli "$@"; }
+
+RUN="$WORK/run${ITERS:+-$ITERS}"
+ASSET=lptpipe/assets/efficientlpt-lite.safetensors
+mkdir -p "$WORK"
+
+# 1. Training data: 40 keyframes per scene (the default), normal traffic, no sweeps.
+if [ ! -d "$WORK/trainval/v1.0-trainval" ]; then
+  lptpipe synth --out "$WORK/trainval" --version v1.0-trainval --scenes "$SCENES" --seed "$DATA_SEED"
+fi
+
+# 2. Training on the train split; a run folder with a checkpoint is resumed where it stopped.
+resume=()
+if [ -f "$RUN/checkpoints/latest.json" ]; then resume=(--resume); fi
+iters=()
+if [ -n "$ITERS" ]; then iters=(--iters "$ITERS"); fi
+time lptpipe train --data "$WORK/trainval" --version v1.0-trainval --split train --config efficientlpt-lite \
+  --out "$RUN" --threads "$THREADS" --workers "$WORKERS" "${iters[@]}" "${resume[@]}"
+
+# 3. The model must be at most 20 MB and load and run on the CPU.
+"$PYTHON" - "$RUN/model.safetensors" <<'EOF'
+import sys
+from pathlib import Path
+
+import torch
+
+from lptpipe.model.checkpoint import load_checkpoint
+
+path = Path(sys.argv[1])
+size = path.stat().st_size
+model = load_checkpoint(path, device="cpu")
+with torch.no_grad():
+    model(torch.zeros(1, 5, *model.config.input_size))
+print(f"{path}: {size / 1e6:.2f} MB, {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters, "
+      f"runs on the CPU; normalisation {model.normalisation.to_dict()}")
+if size > 20 * 1024 * 1024:
+    raise SystemExit(f"{path}: {size} bytes, over the 20 MB limit of the shipped model")
+EOF
+if [ "$INSTALL" = 1 ]; then
+  mkdir -p "$(dirname "$ASSET")"
+  cp "$RUN/model.safetensors" "$ASSET.tmp" && mv "$ASSET.tmp" "$ASSET"
+  echo "installed $ASSET"
+fi
+
+# 4. Score: the pipeline with this model on synthetic mini_val (seed 0, 40 keyframes per scene).
+if [ ! -d "$WORK/mini/v1.0-mini" ]; then
+  lptpipe synth --out "$WORK/mini" --version v1.0-mini --seed 0
+fi
+time lptpipe run --data "$WORK/mini" --version v1.0-mini --split mini_val --work "$WORK/eval${ITERS:+-$ITERS}" \
+  --backend model --checkpoint "$RUN/model.safetensors" --quiet
+lptpipe eval --work "$WORK/eval${ITERS:+-$ITERS}" --split mini_val --out "$WORK/metrics${ITERS:+-$ITERS}.json"
+"$PYTHON" -c "import json, sys; t = json.load(open(sys.argv[1]))['tracking']['all']; \
+print('mini_val PAT %.3f PQ %.3f TQ %.3f LSTQ %.3f' % (t['PAT'], t['PQ'], t['TQ'], t['LSTQ']))" \
+  "$WORK/metrics${ITERS:+-$ITERS}.json"

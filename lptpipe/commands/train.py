@@ -1,0 +1,149 @@
+"""`lptpipe train`: train EfficientLPT on accumulated triplets by the paper's protocol."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def train(
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            help="Run folder: run.json (what the run is), log.jsonl (loss and lr per iteration), checkpoints/ "
+            "(the last checkpoint) and, at the end, model.safetensors (the trained model, for "
+            "`lptpipe run --backend model --checkpoint`). Must be new or empty unless --resume.",
+        ),
+    ],
+    data: Annotated[
+        Path | None,
+        typer.Option(
+            "--data", help="nuScenes dataset root (holds samples/, panoptic/, v1.0-*/). Required for a new run."
+        ),
+    ] = None,
+    version: Annotated[
+        str | None,
+        typer.Option("--version", help="Table version, e.g. v1.0-trainval or v1.0-mini. Required for a new run."),
+    ] = None,
+    split: Annotated[
+        str | None,
+        typer.Option(
+            "--split",
+            help="Official split to train on, every keyframe of every scene (train, val, mini_train, ...; "
+            "not test, which has no ground truth). Default: train.",
+        ),
+    ] = None,
+    config: Annotated[
+        str | None,
+        typer.Option(
+            "--config",
+            help="Model configuration: efficientlpt-b5 (the paper's), efficientlpt-lite (CPU-sized) or a .toml "
+            "path. Its training protocol is its table in manifests/training.toml. Required for a new run.",
+        ),
+    ] = None,
+    iters: Annotated[
+        int | None, typer.Option("--iters", min=1, help="Total iterations (default: the config's protocol).")
+    ] = None,
+    batch_size: Annotated[
+        int | None, typer.Option("--batch-size", min=1, help="Triplets per iteration (default: the protocol's).")
+    ] = None,
+    lr: Annotated[
+        float | None,
+        typer.Option("--lr", min=0.0, help="Base learning rate, before warm-up and steps (default: the protocol's)."),
+    ] = None,
+    device: Annotated[
+        str,
+        typer.Option(
+            "--device", help="cpu, cuda or cuda:N. Mixed precision (the protocol's amp) is used on CUDA only."
+        ),
+    ] = "cpu",
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Continue the run in --out from its last checkpoint: same iteration, learning rate, data order "
+            "and RNG. Options left out are taken from the run; options given must agree with it.",
+        ),
+    ] = False,
+    seed: Annotated[
+        int | None,
+        typer.Option(
+            "--seed", min=0, help="Seed of the initialisation, the data order and the statistics sample (default 0)."
+        ),
+    ] = None,
+    workers: Annotated[
+        int,
+        typer.Option(
+            "--workers", min=0, help="Background processes that prepare batches (0: read them in this process)."
+        ),
+    ] = 0,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            "--threads",
+            min=1,
+            help="torch CPU threads for the training step (default: torch's, one per core). On a busy machine "
+            "fewer threads can be much faster. Resume with the same number for bit-identical losses.",
+        ),
+    ] = None,
+    checkpoint_every: Annotated[
+        int | None,
+        typer.Option(
+            "--checkpoint-every", min=1, help="Checkpoint every N iterations (and at the end; default: the protocol's)."
+        ),
+    ] = None,
+    init_imagenet: Annotated[
+        Path | None,
+        typer.Option(
+            "--init-imagenet",
+            help="ImageNet EfficientNet state dict in timm's tf_efficientnet_* layout (.safetensors, or a plain "
+            "state-dict file read with torch.load(weights_only=True)) to initialise the backbone; SE, the "
+            "classifier and the stem conv are dropped and what did not load is listed.",
+        ),
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Override a parameter (repeatable): model.<field> (e.g. model.input_height=64), "
+            "training.<field> (e.g. training.warmup_iters=50), project.<field> or accumulate.num_scans.",
+        ),
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars.")] = False,
+) -> None:
+    """Train EfficientLPT on the accumulated triplets (t-2, t-1, t) of a split.
+
+    Samples are projected exactly as `lptpipe run` projects them. SGD with momentum, linear warm-up from
+    lr/3, step decay, weight decay, gradient clipping; input normalisation statistics are computed from
+    the training split and stored in the checkpoint. Losses and the learning rate go to RUN/log.jsonl.
+    """
+    from lptpipe.training.loop import run_training
+    from lptpipe.training.resolve import TrainOptions, resolve
+
+    def echo(message: str) -> None:
+        typer.echo(message, err=True)
+
+    options = TrainOptions(
+        out=out,
+        data=data,
+        version=version,
+        split=split,
+        config=config,
+        iters=iters,
+        batch_size=batch_size,
+        lr=lr,
+        device=device,
+        resume=resume,
+        seed=seed,
+        workers=workers,
+        threads=threads,
+        checkpoint_every=checkpoint_every,
+        init_imagenet=init_imagenet,
+        overrides=tuple(set_ or ()),
+        progress=not quiet,
+    )
+    setup, resuming = resolve(options, echo)
+    run_training(setup, resume=resuming)

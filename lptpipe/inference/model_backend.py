@@ -1,0 +1,138 @@
+"""The network backend of the infer stage: an EfficientLPT checkpoint labels each triplet's range image.
+
+Per batch: prepare_image (normalise, resize to the network input) -> the network in eval mode without gradients
+-> PanopticPrediction at the input size -> nearest resize back to the native size of each image. Pixels that hold
+no point are set to void there (the network labels every pixel, but only pixels with a point mean anything, and
+KNN back-projection never reads the others), instances left without pixels by the resize or that masking are
+dropped, and the survivors are renumbered 1..K in their order (best fusion score first).
+
+Deterministic on the CPU: the same checkpoint and inputs give the same panoptic images. bf16 autocast is offered
+on CUDA only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import lptpipe
+from lptpipe.errors import ConfigError
+from lptpipe.inference.backend import TripletInput
+from lptpipe.inference.panoptic import PanopticImage
+from lptpipe.model.checkpoint import load_checkpoint
+from lptpipe.model.efficientlpt import EfficientLPT, PanopticPrediction
+from lptpipe.model.preprocess import labels_to_native, prepare_image
+
+DEFAULT_CHECKPOINT = Path(lptpipe.__file__).resolve().parent / "assets" / "efficientlpt-lite.safetensors"
+
+
+def resolve_checkpoint(path: str | Path | None) -> Path:
+    """The checkpoint to use: `path`, or the shipped efficientlpt-lite model when None; ConfigError if missing."""
+    if path is None:
+        if not DEFAULT_CHECKPOINT.is_file():
+            raise ConfigError(
+                f"{DEFAULT_CHECKPOINT}: the shipped efficientlpt-lite checkpoint is not installed; pass "
+                "--checkpoint with a model you trained (lptpipe train)"
+            )
+        return DEFAULT_CHECKPOINT
+    resolved = Path(path).expanduser()
+    if not resolved.is_file():
+        raise ConfigError(f"{resolved}: model checkpoint not found (--checkpoint)")
+    return resolved.resolve()
+
+
+def _check_device(device: str, autocast: bool) -> torch.device:
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ConfigError(f"infer.device must be 'cpu' or 'cuda', got {device!r} ({e})") from None
+    if parsed.type not in ("cpu", "cuda"):
+        raise ConfigError(f"infer.device must be 'cpu' or 'cuda', got {device!r}")
+    if parsed.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"infer.device is {device!r} but this torch has no usable CUDA device; use device cpu")
+    if autocast and parsed.type != "cuda":
+        raise ConfigError(
+            "infer.autocast = true needs infer.device = cuda: bf16 autocast runs on the GPU only (on the CPU it "
+            "would be slower and change the results); set infer.autocast = false for CPU runs"
+        )
+    return parsed
+
+
+def compact_instances(
+    semantic: np.ndarray, instance: np.ndarray, instance_class: np.ndarray, instance_score: np.ndarray
+) -> PanopticImage:
+    """A PanopticImage keeping only the instances that still own a pixel, renumbered 1..K in id order.
+
+    semantic (H, W) challenge classes, instance (H, W) ids 1..N (0 = none), instance_class / instance_score (N,).
+    """
+    present = np.zeros(instance_class.shape[0] + 1, dtype=bool)
+    present[instance.reshape(-1)] = True
+    present[0] = False
+    new_id = np.cumsum(present) * present  # 0 for vanished ids and for 0
+    kept = np.flatnonzero(present[1:])
+    return PanopticImage(
+        semantic=semantic.astype(np.uint8),
+        instance=new_id[instance].astype(np.uint16),
+        instance_class=instance_class[kept].astype(np.uint8),
+        instance_score=instance_score[kept].astype(np.float32),
+    )
+
+
+def prediction_to_native(prediction: PanopticPrediction, image: np.ndarray) -> PanopticImage:
+    """The network's prediction (input size) as a PanopticImage at the native size of `image` (5, H, W)."""
+    native_size = tuple(image.shape[1:])
+    semantic = labels_to_native(prediction.semantic.cpu().numpy(), native_size)
+    instance = labels_to_native(prediction.instance.cpu().numpy(), native_size)
+    empty = image[0] < 0
+    semantic[empty] = 0
+    instance[empty] = 0
+    panoptic = compact_instances(
+        semantic,
+        instance,
+        prediction.instance_class.cpu().numpy(),
+        prediction.instance_score.float().cpu().numpy(),
+    )
+    panoptic.validate()
+    return panoptic
+
+
+class ModelBackend:
+    """InferenceBackend running an EfficientLPT network (lptpipe.inference.backend.InferenceBackend)."""
+
+    name = "model"
+
+    def __init__(
+        self, model: EfficientLPT, checkpoint: Path, device: str | torch.device = "cpu", autocast: bool = False
+    ) -> None:
+        self.device = _check_device(str(device), autocast)
+        self.model = model.to(self.device).eval()
+        self.checkpoint = Path(checkpoint)
+        self.autocast = bool(autocast)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path | None, *, device: str = "cpu", autocast: bool = False) -> ModelBackend:
+        checkpoint = resolve_checkpoint(path)
+        target = _check_device(device, autocast)  # before loading, so a bad setting fails fast
+        return cls(load_checkpoint(checkpoint, device=target), checkpoint, target, autocast)
+
+    def needs_ground_truth(self) -> bool:
+        return False
+
+    def raw_inputs(self) -> list[Path]:
+        return [self.checkpoint]
+
+    def infer(self, batch: Sequence[TripletInput]) -> list[PanopticImage]:
+        if not batch:
+            return []
+        model = self.model
+        images = torch.stack(
+            [prepare_image(item.image, model.normalisation, model.input_size) for item in batch]
+        ).to(self.device)
+        precision = torch.autocast("cuda", dtype=torch.bfloat16) if self.autocast else contextlib.nullcontext()
+        with torch.no_grad(), precision:
+            predictions = model(images)
+        return [prediction_to_native(p, item.image) for p, item in zip(predictions, batch, strict=True)]

@@ -1,0 +1,138 @@
+"""Training targets of one image at the network input size: semantic channels and thing instances.
+
+Class conventions (docs: the model API): semantic channel c is challenge class c + 1; challenge 0 (void: noise,
+ignored classes and empty pixels) becomes IGNORE_LABEL. Thing instances carry thing indices 0..9 (challenge
+1..10); each has the tight box of its mask in input pixels, x2 = max column + 1 and y2 = max row + 1 (a box
+covers [x1, x2) x [y1, y2), lptpipe.model.box_ops).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from lptpipe.model.semantic_loss import IGNORE_LABEL
+from lptpipe.taxonomy import STUFF_CLASSES, THING_CLASSES
+
+NUM_SEMANTIC_CLASSES = len(THING_CLASSES) + len(STUFF_CLASSES)
+
+
+@dataclass
+class TrainingTarget:
+    """semantic (h, w) int64 channel ids 0..15 or 255; boxes (K, 4) float32; labels (K,) int64; masks (K, h, w)."""
+
+    semantic: torch.Tensor
+    boxes: torch.Tensor
+    labels: torch.Tensor
+    masks: torch.Tensor
+
+    @property
+    def num_instances(self) -> int:
+        return int(self.labels.shape[0])
+
+    def to(self, device: torch.device | str) -> TrainingTarget:
+        return TrainingTarget(
+            semantic=self.semantic.to(device),
+            boxes=self.boxes.to(device),
+            labels=self.labels.to(device),
+            masks=self.masks.to(device),
+        )
+
+    def instance_targets(self) -> dict[str, torch.Tensor]:
+        """The dict the RPN and the cascade take: 'boxes', 'labels', 'masks'."""
+        return {"boxes": self.boxes, "labels": self.labels, "masks": self.masks}
+
+
+def semantic_channels(semantic: np.ndarray) -> np.ndarray:
+    """(h, w) challenge ids 0..16 -> int64 channel ids 0..15, IGNORE_LABEL where the class is 0 (void)."""
+    semantic = np.asarray(semantic)
+    if semantic.size and (int(semantic.min()) < 0 or int(semantic.max()) > NUM_SEMANTIC_CLASSES):
+        raise ValueError(f"semantic labels must be challenge ids 0..{NUM_SEMANTIC_CLASSES}, "
+                         f"got {int(semantic.min())}..{int(semantic.max())}")
+    channels = semantic.astype(np.int64) - 1
+    channels[channels < 0] = IGNORE_LABEL
+    return channels
+
+
+def fill_mask_gaps(semantic: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    """instance ids with every void pixel (semantic 0: empty or unlabelled) that lies between two pixels of one
+    instance, directly above and below it or directly left and right of it, given to that instance.
+
+    A range image leaves rows and columns without a point inside an object (between the beams, between the
+    azimuth steps of the scans); the object's silhouette covers them. A mask head predicting 14 x 14 or 28 x 28
+    cells cannot reproduce such a comb, and trained on it learns probabilities near 0.5 that lose the fusion.
+    """
+    filled = instance.copy()
+    for axis in (0, 1):
+        before = np.roll(filled, 1, axis=axis)
+        after = np.roll(filled, -1, axis=axis)
+        gap = (filled == 0) & (semantic == 0) & (before == after) & (before > 0)
+        # np.roll wraps around; the first and last row / column have only one neighbour.
+        edge = [slice(None)] * 2
+        edge[axis] = [0, -1]
+        gap[tuple(edge)] = False
+        filled = np.where(gap, before, filled)
+    return filled
+
+
+def build_target(semantic: np.ndarray, instance: np.ndarray, *, fill_gaps: bool = True) -> TrainingTarget:
+    """Targets from a panoptic image at the network input size.
+
+    semantic: (h, w) challenge ids 0..16; instance: (h, w) local instance ids (0 = none), as
+    lptpipe.inference.oracle.oracle_panoptic gives them after lptpipe.model.preprocess.resize_labels. Ids need
+    not be compact (an instance may vanish in the resize); instances come out in ascending id order. Every pixel
+    of an instance must carry the same thing class; ValueError otherwise.
+    fill_gaps: the instance masks also cover the void pixels that fill_mask_gaps gives them (the boxes stay the
+    tight boxes of the labelled pixels, which contain those gaps; the semantic target keeps them ignored).
+    """
+    semantic = np.asarray(semantic)
+    instance = np.asarray(instance)
+    if semantic.ndim != 2 or semantic.shape != instance.shape:
+        raise ValueError(f"semantic {semantic.shape} and instance {instance.shape} must be (h, w) of one size")
+    if not np.issubdtype(instance.dtype, np.integer) or (instance.size and int(instance.min()) < 0):
+        raise ValueError("instance ids must be non-negative integers")
+    height, width = semantic.shape
+    channels = semantic_channels(semantic)
+
+    flat_instance = instance.reshape(-1).astype(np.int64)
+    thing_pixels = np.flatnonzero(flat_instance > 0)
+    ids, slot = np.unique(flat_instance[thing_pixels], return_inverse=True)
+    count = ids.shape[0]
+    classes = semantic.reshape(-1)[thing_pixels].astype(np.int64)
+    low = np.full(count, np.iinfo(np.int64).max)
+    high = np.full(count, -1, dtype=np.int64)
+    np.minimum.at(low, slot, classes)
+    np.maximum.at(high, slot, classes)
+    mixed = np.flatnonzero(low != high)
+    if mixed.size:
+        raise ValueError(f"instance {int(ids[mixed[0]])} covers pixels of several classes")
+    not_thing = np.flatnonzero((low < THING_CLASSES[0]) | (low > THING_CLASSES[-1]))
+    if not_thing.size:
+        raise ValueError(f"instance {int(ids[not_thing[0]])} has class {int(low[not_thing[0]])}, not a thing class "
+                         f"({THING_CLASSES[0]}..{THING_CLASSES[-1]})")
+
+    rows, cols = np.divmod(thing_pixels, width)
+    box = np.empty((count, 4), dtype=np.int64)
+    box[:, 0] = width
+    box[:, 1] = height
+    box[:, 2:] = -1
+    np.minimum.at(box[:, 0], slot, cols)
+    np.minimum.at(box[:, 1], slot, rows)
+    np.maximum.at(box[:, 2], slot, cols)
+    np.maximum.at(box[:, 3], slot, rows)
+    box[:, 2:] += 1
+
+    if fill_gaps:
+        flat_instance = fill_mask_gaps(semantic, instance.astype(np.int64)).reshape(-1)
+        thing_pixels = np.flatnonzero(flat_instance > 0)
+        slot = np.searchsorted(ids, flat_instance[thing_pixels])
+    masks = np.zeros((count, height * width), dtype=bool)
+    masks[slot, thing_pixels] = True
+    return TrainingTarget(
+        semantic=torch.from_numpy(channels),
+        boxes=torch.from_numpy(box.astype(np.float32)),
+        labels=torch.from_numpy(low - THING_CLASSES[0]),
+        masks=torch.from_numpy(masks.reshape(count, height, width)),
+    )

@@ -1,0 +1,197 @@
+"""Training checkpoints: weights, optimiser momentum, iteration, RNG and data-order position, with no pickle.
+
+RUN/checkpoints/iter_<N>/ holds
+  model.safetensors      the network (lptpipe.model.checkpoint.save_checkpoint: weights + config + normalisation)
+  optimizer.safetensors  SGD momentum buffers, keyed by parameter name
+  state.json             iteration, learning rate, sampler position, RNG states, GradScaler state and the
+                         sha256 of the two tensor files
+A checkpoint is written into a temporary folder that is renamed into place; RUN/checkpoints/latest.json,
+replaced atomically afterwards, is the commit point. Older checkpoints are deleted once a newer one is
+committed, so a run keeps its last checkpoint (and, at the end, the final one and RUN/model.safetensors).
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from lptpipe.errors import ConfigError
+from lptpipe.pipeline.atomic import atomic_write_text, fsync_dir
+
+CHECKPOINTS_DIR = "checkpoints"
+LATEST = "latest.json"
+MODEL_FILE = "model.safetensors"
+OPTIMIZER_FILE = "optimizer.safetensors"
+STATE_FILE = "state.json"
+STATE_FORMAT = "lptpipe-train-state/1"
+MOMENTUM_PREFIX = "momentum."
+
+
+def checkpoint_name(iteration: int) -> str:
+    return f"iter_{iteration:07d}"
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _fsync(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+# ------------------------------------------------------------------------------------------------
+# RNG and optimiser state
+
+
+def rng_state() -> dict[str, Any]:
+    """The global torch RNG states (CPU, and every CUDA device if CUDA is in use), JSON-ready."""
+    state: dict[str, Any] = {"torch": base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode("ascii")}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = [base64.b64encode(s.numpy().tobytes()).decode("ascii") for s in torch.cuda.get_rng_state_all()]
+    return state
+
+
+def _state_tensor(text: str) -> torch.Tensor:
+    return torch.frombuffer(bytearray(base64.b64decode(text)), dtype=torch.uint8)
+
+
+def restore_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(_state_tensor(state["torch"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([_state_tensor(s) for s in state["cuda"]])
+
+
+def momentum_tensors(model: nn.Module, optimizer: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
+    """The SGD momentum buffer of every parameter that has one, by parameter name, on the CPU."""
+    out = {}
+    for name, param in model.named_parameters():
+        buffer = optimizer.state.get(param, {}).get("momentum_buffer")
+        if buffer is not None:
+            out[MOMENTUM_PREFIX + name] = buffer.detach().to("cpu").contiguous()
+    return out
+
+
+def restore_momentum(model: nn.Module, optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], path: Path):
+    params = dict(model.named_parameters())
+    unknown = sorted(k for k in tensors if not k.startswith(MOMENTUM_PREFIX) or k[len(MOMENTUM_PREFIX) :] not in params)
+    if unknown:
+        raise ConfigError(f"{path}: momentum for parameters the model does not have: {', '.join(unknown[:5])}")
+    for key, value in tensors.items():
+        param = params[key[len(MOMENTUM_PREFIX) :]]
+        if value.shape != param.shape:
+            raise ConfigError(
+                f"{path}: momentum {key} has shape {list(value.shape)}, the parameter {list(param.shape)}"
+            )
+        optimizer.state[param]["momentum_buffer"] = value.to(device=param.device, dtype=param.dtype).clone()
+
+
+# ------------------------------------------------------------------------------------------------
+# Writing and reading checkpoints
+
+
+def save_training_checkpoint(
+    run_dir: Path,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    state: dict[str, Any],
+    *,
+    metadata: dict[str, str],
+) -> Path:
+    """Write checkpoint `state["iteration"]` atomically, commit it as the latest and delete older ones."""
+    from safetensors.torch import save_file
+
+    from lptpipe.model.checkpoint import save_checkpoint
+
+    root = run_dir / CHECKPOINTS_DIR
+    root.mkdir(parents=True, exist_ok=True)
+    name = checkpoint_name(int(state["iteration"]))
+    tmp = root / f".tmp-{name}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        save_checkpoint(tmp / MODEL_FILE, model, metadata=metadata)
+        save_file(momentum_tensors(model, optimizer), str(tmp / OPTIMIZER_FILE))
+        record = {
+            "format": STATE_FORMAT,
+            **state,
+            "sha256": {MODEL_FILE: sha256(tmp / MODEL_FILE), OPTIMIZER_FILE: sha256(tmp / OPTIMIZER_FILE)},
+        }
+        (tmp / STATE_FILE).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+        for file in (MODEL_FILE, OPTIMIZER_FILE, STATE_FILE):
+            _fsync(tmp / file)
+        final = root / name
+        if final.exists():  # left by a run killed between this rename and the commit below
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        fsync_dir(root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    atomic_write_text(root / LATEST, json.dumps({"checkpoint": name, "iteration": int(state["iteration"])}) + "\n")
+    for old in root.iterdir():
+        if old.name != name and old.is_dir():
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The committed latest checkpoint folder of a run, or None if it has none."""
+    pointer = run_dir / CHECKPOINTS_DIR / LATEST
+    if not pointer.is_file():
+        return None
+    try:
+        name = json.loads(pointer.read_text(encoding="utf-8"))["checkpoint"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"{pointer}: unreadable checkpoint pointer ({e})") from e
+    folder = run_dir / CHECKPOINTS_DIR / str(name)
+    if not folder.is_dir():
+        raise ConfigError(f"{pointer}: points at {folder}, which does not exist")
+    return folder
+
+
+def read_training_state(folder: Path) -> dict[str, Any]:
+    """state.json of a checkpoint folder, after checking that its tensor files are the ones it was written with."""
+    path = folder / STATE_FILE
+    try:
+        state = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{path}: unreadable training state ({e})") from e
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        raise ConfigError(f"{path}: not a training state of format {STATE_FORMAT}")
+    for file, digest in state.get("sha256", {}).items():
+        if not (folder / file).is_file():
+            raise ConfigError(f"{folder / file}: missing from the checkpoint")
+        if sha256(folder / file) != digest:
+            raise ConfigError(f"{folder / file}: content differs from the checkpoint's record (corrupt file?)")
+    return state
+
+
+def read_momentum(folder: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    return load_file(str(folder / OPTIMIZER_FILE), device="cpu")
+
+
+def remove_stale_temporaries(run_dir: Path) -> None:
+    """Delete half-written checkpoint folders of a run that was killed while writing one."""
+    root = run_dir / CHECKPOINTS_DIR
+    if root.is_dir():
+        for entry in root.iterdir():
+            if entry.name.startswith(".tmp-") and entry.is_dir():
+                shutil.rmtree(entry, ignore_errors=True)
+            elif entry.name.startswith(".tmp-"):
+                entry.unlink(missing_ok=True)

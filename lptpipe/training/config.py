@@ -1,0 +1,106 @@
+"""The training protocol of each model configuration: manifests/training.toml, one table per model config."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from lptpipe.errors import ConfigError
+from lptpipe.manifests import load_manifest
+from lptpipe.training.schedule import LearningRateSchedule
+
+TRAINING_MANIFEST = "training.toml"
+AMP_MODES = ("bf16", "fp16", "none")
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Optimiser, schedule and bookkeeping of one training run (see manifests/training.toml for the values)."""
+
+    iterations: int
+    batch_size: int
+    lr: float
+    momentum: float
+    weight_decay: float
+    warmup_iters: int
+    warmup_factor: float
+    lr_steps: tuple[int, ...]
+    lr_gamma: float
+    grad_clip_norm: float
+    amp: str  # on CUDA only: "bf16" (autocast, no scaler), "fp16" (autocast + GradScaler) or "none"
+    checkpoint_every: int
+    normalisation_samples: int
+    seed: int
+
+    def __post_init__(self) -> None:
+        positive = ("iterations", "batch_size", "checkpoint_every", "normalisation_samples")
+        for name in positive:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"training.{name} must be a positive integer, got {value!r}")
+        if not 0 <= self.momentum < 1:
+            raise ConfigError(f"training.momentum must be in [0, 1), got {self.momentum}")
+        if self.weight_decay < 0:
+            raise ConfigError(f"training.weight_decay must be >= 0, got {self.weight_decay}")
+        if not self.grad_clip_norm > 0:
+            raise ConfigError(f"training.grad_clip_norm must be positive, got {self.grad_clip_norm}")
+        if self.amp not in AMP_MODES:
+            raise ConfigError(f"training.amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"training.seed must be a non-negative integer, got {self.seed!r}")
+        self.schedule()  # validates the schedule fields
+
+    def schedule(self) -> LearningRateSchedule:
+        return LearningRateSchedule(
+            base_lr=self.lr,
+            warmup_iters=self.warmup_iters,
+            warmup_factor=self.warmup_factor,
+            steps=self.lr_steps,
+            gamma=self.lr_gamma,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["lr_steps"] = list(self.lr_steps)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], source: str = "training config") -> TrainingConfig:
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(names))
+        missing = [n for n in names if n not in d]
+        if unknown:
+            raise ConfigError(f"{source}: unknown training parameter(s) {', '.join(unknown)}")
+        if missing:
+            raise ConfigError(f"{source}: missing training parameter(s) {', '.join(missing)}")
+        values = dict(d)
+        try:
+            values["lr_steps"] = tuple(int(s) for s in values["lr_steps"])
+            for name in ("lr", "momentum", "weight_decay", "warmup_factor", "lr_gamma", "grad_clip_norm"):
+                if isinstance(values[name], bool) or not isinstance(values[name], int | float):
+                    raise ConfigError(f"{source}: training.{name} must be a number, got {values[name]!r}")
+                values[name] = float(values[name])
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"{source}: training.lr_steps must be a list of integers ({e})") from e
+        return cls(**values)
+
+
+def training_tables() -> dict[str, Any]:
+    return load_manifest(TRAINING_MANIFEST)
+
+
+def load_training_config(model_name: str) -> TrainingConfig:
+    """The protocol of the model config named `model_name` (its table in manifests/training.toml).
+
+    A model config given as a TOML path trains with the table of the name it declares; a name with no
+    table is an error that lists the known ones.
+    """
+    tables = training_tables()
+    if model_name not in tables or not isinstance(tables[model_name], dict):
+        known = ", ".join(sorted(k for k, v in tables.items() if isinstance(v, dict)))
+        raise ConfigError(
+            f"manifests/{TRAINING_MANIFEST}: no training protocol for model config {model_name!r}; known: {known}"
+        )
+    return TrainingConfig.from_dict(tables[model_name], f"manifests/{TRAINING_MANIFEST} [{model_name}]")

@@ -1,0 +1,187 @@
+"""Training samples: every (scene, keyframe) triplet of a split, projected exactly as the pipeline projects it.
+
+A sample is the accumulated triplet t-2..t (fewer members at the start of a scene) built by
+lptpipe.model.sample.triplet_sample (the pipeline's merge_scans, project_points with the [project]
+parameters and oracle_panoptic), normalised and resized by prepare_image / resize_panoptic to the
+network's input size, and turned into a TrainingTarget by build_target.
+
+The order is an endless stream of epochs; epoch e is a permutation of the samples drawn from
+default_rng([seed, e]). Batch i is the stream positions i*B .. i*B+B-1, so the data order is a pure
+function of (seed, batch size, iteration): a resumed run continues it exactly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from lptpipe.data.nuscenes import NuScenesReader, Scene
+from lptpipe.errors import DatasetError
+from lptpipe.geometry.projection import ProjectionParams
+
+# Splits whose scenes have no panoptic ground truth in any nuScenes release.
+SPLITS_WITHOUT_GROUND_TRUTH = ("test",)
+
+
+@dataclass(frozen=True, order=True)
+class SampleKey:
+    scene: str
+    keyframe: int
+
+
+def split_samples(reader: NuScenesReader, split: str) -> list[SampleKey]:
+    """Every keyframe of every scene of `split` that the dataset holds, scenes in the devkit's order."""
+    where = reader.dataroot / reader.version
+    if split in SPLITS_WITHOUT_GROUND_TRUTH:
+        raise DatasetError(where, f"split {split!r} has no panoptic ground truth; train on train, val or mini_train")
+    if not reader.has_panoptic:
+        raise DatasetError(where, "no panoptic labels (panoptic.json / panoptic/): training needs the ground truth")
+    keys = []
+    for name in reader.split_scene_names(split):
+        keys += [SampleKey(name, t) for t in range(len(reader.scene(name).keyframes))]
+    if not keys:
+        raise DatasetError(where, f"split {split!r} has no keyframes")
+    return keys
+
+
+class SampleOrder:
+    """The endless, seeded, epoch-wise shuffled stream of sample indices."""
+
+    def __init__(self, num_items: int, seed: int) -> None:
+        if num_items < 1:
+            raise ValueError("SampleOrder needs at least one sample")
+        self.num_items = num_items
+        self.seed = seed
+        self._epoch = -1
+        self._permutation = np.empty(0, dtype=np.int64)
+
+    def permutation(self, epoch: int) -> np.ndarray:
+        if epoch != self._epoch:
+            self._permutation = np.random.default_rng([self.seed, epoch]).permutation(self.num_items)
+            self._epoch = epoch
+        return self._permutation
+
+    def at(self, position: int) -> int:
+        epoch, offset = divmod(position, self.num_items)
+        return int(self.permutation(epoch)[offset])
+
+    def batch(self, iteration: int, batch_size: int) -> list[int]:
+        """The sample indices of batch `iteration` (0-based)."""
+        start = iteration * batch_size
+        return [self.at(p) for p in range(start, start + batch_size)]
+
+    def position(self, iteration: int, batch_size: int) -> dict[str, int]:
+        """Where the stream stands before batch `iteration`: recorded in checkpoints."""
+        epoch, offset = divmod(iteration * batch_size, self.num_items)
+        return {"position": iteration * batch_size, "epoch": epoch, "offset": offset}
+
+
+class BatchPlan(torch.utils.data.Sampler):
+    """The batches of iterations start .. stop-1, as index lists (a DataLoader batch_sampler)."""
+
+    def __init__(self, order: SampleOrder, batch_size: int, start: int, stop: int) -> None:
+        self.order = order
+        self.batch_size = batch_size
+        self.start = start
+        self.stop = stop
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for iteration in range(self.start, self.stop):
+            yield self.order.batch(iteration, self.batch_size)
+
+    def __len__(self) -> int:
+        return max(0, self.stop - self.start)
+
+
+class TripletDataset(torch.utils.data.Dataset):
+    """Sample i -> (image (5, h, w) float32 tensor, TrainingTarget) at the network's input size.
+
+    `normalisation` may be set after construction (the statistics are computed from native_image()).
+    """
+
+    def __init__(
+        self,
+        reader: NuScenesReader,
+        keys: Sequence[SampleKey],
+        projection: ProjectionParams,
+        num_scans: int,
+        input_size: tuple[int, int],
+        normalisation=None,
+    ) -> None:
+        self.reader = reader
+        self.keys = list(keys)
+        self.projection = projection
+        self.num_scans = num_scans
+        self.input_size = input_size
+        self.normalisation = normalisation
+        self._scenes: dict[str, Scene] = {}
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def _scene(self, name: str) -> Scene:
+        if name not in self._scenes:
+            self._scenes[name] = self.reader.scene(name)
+        return self._scenes[name]
+
+    def triplet(self, index: int):
+        """(native image (5, H, W), PanopticImage (H, W)) of sample `index`: the pipeline's own triplet."""
+        from lptpipe.model.sample import triplet_sample
+
+        key = self.keys[index]
+        return triplet_sample(self._scene(key.scene), key.keyframe, self.projection, num_scans=self.num_scans)
+
+    def native_image(self, index: int) -> np.ndarray:
+        """(5, H, W) float32 native range image of sample `index` (empty pixels: range -1)."""
+        return self.triplet(index)[0]
+
+    def __getitem__(self, index: int):
+        from lptpipe.model.preprocess import prepare_image, resize_panoptic
+        from lptpipe.model.targets import build_target
+
+        if self.normalisation is None:
+            raise RuntimeError("TripletDataset: set the normalisation before reading samples")
+        native, panoptic = self.triplet(index)
+        image = prepare_image(native, self.normalisation, self.input_size)
+        semantic, instance = resize_panoptic(panoptic, self.input_size)
+        return image, build_target(semantic, instance)
+
+
+def collate(batch: list) -> tuple[torch.Tensor, list]:
+    images, targets = zip(*batch, strict=True)
+    return torch.stack(images), list(targets)
+
+
+def _worker_init(_worker_id: int) -> None:
+    # The samples are pure functions of their key (no random augmentation), so workers need no seeding;
+    # one thread each keeps N workers from oversubscribing the cores the training step uses.
+    torch.set_num_threads(1)
+
+
+def batches(
+    dataset: TripletDataset, order: SampleOrder, batch_size: int, start: int, stop: int, workers: int = 0
+) -> Iterator[tuple[torch.Tensor, list]]:
+    """(images (B, 5, h, w), targets) of iterations start .. stop-1, in order.
+
+    workers=0 reads in this process. With workers, a torch DataLoader reads ahead; it gets its own
+    generator so that creating it draws nothing from the global RNG, which the training step uses
+    (RPN / RoI sampling) and a resumed run restores.
+    """
+    plan = BatchPlan(order, batch_size, start, stop)
+    if workers == 0:
+        for indices in plan:
+            yield collate([dataset[i] for i in indices])
+        return
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_sampler=plan,
+        num_workers=workers,
+        collate_fn=collate,
+        worker_init_fn=_worker_init,
+        generator=torch.Generator().manual_seed(order.seed),
+        prefetch_factor=2,
+    )
+    yield from loader

@@ -1,0 +1,284 @@
+"""The training loop: SGD with momentum, warm-up + step schedule, gradient clipping, AMP on CUDA, checkpoints.
+
+One iteration: set the learning rate of this step, read batch i of the seeded order, sum the network's
+named losses, backpropagate, clip the gradient's L2 norm, step, log. Every `checkpoint_every`
+iterations (and at the end) the whole state is checkpointed, so `--resume` continues with the same
+iteration, learning rate, data order and RNG: on the CPU a resumed run's losses equal an uninterrupted
+run's bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from lptpipe.errors import ConfigError, LptpipeError
+from lptpipe.training import checkpointing as ckpt
+from lptpipe.training.config import TrainingConfig
+from lptpipe.training.data import SampleOrder, TripletDataset, batches
+from lptpipe.training.imagenet import init_backbone_from_imagenet
+from lptpipe.training.run_dir import FINAL_MODEL, TrainingLog, write_run
+from lptpipe.training.statistics import normalisation_of, statistics_sample
+
+
+class TrainingError(LptpipeError):
+    """Training cannot go on (a non-finite loss, a checkpoint that does not fit the run)."""
+
+
+@dataclass
+class TrainingSetup:
+    """Everything one training run needs, resolved and checked by the command."""
+
+    out: Path
+    dataset: TripletDataset
+    model_config: Any  # lptpipe.model.config.ModelConfig
+    training: TrainingConfig
+    identity: dict[str, Any]  # what run.json pins (see run_dir)
+    device: str = "cpu"
+    workers: int = 0
+    threads: int | None = None  # torch CPU threads; None keeps torch's default
+    init_imagenet: Path | None = None
+    progress: bool = True
+    echo: Callable[[str], None] = print
+
+
+@dataclass
+class TrainingOutcome:
+    start_iteration: int
+    iterations: int
+    final_model: Path
+    entries: list[dict[str, Any]] = field(default_factory=list)  # the log entries of this session
+
+
+def compute_normalisation(dataset: TripletDataset, training: TrainingConfig, progress: bool):
+    """Mean and std per channel over the valid pixels of the native images of a seeded sample of triplets."""
+    indices = statistics_sample(len(dataset), training.normalisation_samples, training.seed)
+    bar = tqdm(indices, desc="normalisation statistics", unit="triplet", disable=not progress, leave=False)
+    return normalisation_of(dataset.native_image(i) for i in bar)
+
+
+def find_backbone(model: torch.nn.Module) -> torch.nn.Module:
+    """The EfficientNet backbone of the network (the one with the PCM in front; the REN is the other one)."""
+    from lptpipe.model.efficientnet import EfficientNetFeatures
+
+    candidates = [m for m in model.modules() if isinstance(m, EfficientNetFeatures) and m.in_channels != 1]
+    if len(candidates) != 1:
+        raise TrainingError(f"expected one EfficientNet backbone in the model, found {len(candidates)}")
+    return candidates[0]
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "cpu":
+        return torch.device("cpu")
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"--device {device}: CUDA is not available on this machine (torch {torch.__version__})")
+        return torch.device(device)
+    raise ConfigError(f"--device must be cpu or cuda (or cuda:N), got {device!r}")
+
+
+def amp_dtype(training: TrainingConfig, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype: AMP on CUDA only; bf16 falls back to fp16 (with a GradScaler) where unsupported."""
+    if device.type != "cuda" or training.amp == "none":
+        return None
+    if training.amp == "bf16" and torch.cuda.is_bf16_supported():
+        return torch.bfloat16
+    return torch.float16
+
+
+def _save_final(final: Path, model: torch.nn.Module, metadata: dict[str, str]) -> None:
+    from lptpipe.model.checkpoint import save_checkpoint
+
+    save_checkpoint(final, model, metadata=metadata)  # atomic: temp file + rename
+
+
+def run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
+    """Train (or resume) the run `setup` describes; returns where it ended and this session's log entries."""
+    threads = torch.get_num_threads()
+    if setup.threads is not None:
+        torch.set_num_threads(setup.threads)
+    try:
+        return _run_training(setup, resume=resume)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
+    from lptpipe.model.checkpoint import load_checkpoint
+    from lptpipe.model.efficientlpt import build_efficientlpt
+
+    training = setup.training
+    out = setup.out
+    device = resolve_device(setup.device)
+    schedule = training.schedule()
+    order = SampleOrder(len(setup.dataset), training.seed)
+    ckpt.remove_stale_temporaries(out)
+
+    if resume:
+        folder = ckpt.latest_checkpoint(out)
+        if folder is None:
+            raise ConfigError(f"{out}: --resume, but the run has no checkpoint yet; start it without --resume")
+        state = ckpt.read_training_state(folder)
+        model = load_checkpoint(folder / ckpt.MODEL_FILE, device=str(device), expected_config=setup.model_config)
+        sampler = state["sampler"]
+        if (sampler["num_items"], sampler["batch_size"]) != (len(setup.dataset), training.batch_size):
+            raise ConfigError(
+                f"{folder / ckpt.STATE_FILE}: the run read {sampler['num_items']} samples in batches of "
+                f"{sampler['batch_size']}, now {len(setup.dataset)} in batches of {training.batch_size} "
+                f"(has the dataset changed?)"
+            )
+        start = int(state["iteration"])
+        normalisation = model.normalisation
+        if start >= training.iterations:
+            setup.echo(f"{out}: the run already finished its {training.iterations} iterations; nothing to do")
+            final = out / FINAL_MODEL
+            if not final.is_file():
+                _save_final(final, model, {"iteration": str(start)})
+            return TrainingOutcome(start_iteration=start, iterations=training.iterations, final_model=final)
+        setup.echo(f"resuming {out} at iteration {start} of {training.iterations} (lr {schedule.lr(start):.6g})")
+    else:
+        torch.manual_seed(training.seed)
+        normalisation, stats_info = compute_normalisation(setup.dataset, training, setup.progress)
+        setup.echo(
+            f"normalisation from {stats_info['triplets']} triplets ({stats_info['pixels']} pixels): "
+            f"mean {[round(v, 4) for v in normalisation.mean]}, std {[round(v, 4) for v in normalisation.std]}"
+        )
+        torch.manual_seed(training.seed)
+        model = build_efficientlpt(setup.model_config, normalisation)
+        imagenet_info = None
+        if setup.init_imagenet is not None:
+            report = init_backbone_from_imagenet(find_backbone(model), setup.init_imagenet)
+            setup.echo(report.summary(setup.init_imagenet))
+            imagenet_info = {
+                "loaded": len(report.loaded),
+                "dropped": [name for name, _ in report.dropped],
+                "mismatched": [[name, list(a), list(b)] for name, a, b in report.mismatched],
+                "unexpected": report.unexpected,
+                "not_loaded": report.not_loaded,
+            }
+        model.to(device)
+        write_run(
+            out,
+            setup.identity,
+            {
+                "normalisation": normalisation.to_dict(),
+                "normalisation_sample": stats_info,
+                "imagenet_init": imagenet_info,
+                "samples": len(setup.dataset),
+                "training": training.to_dict(),
+            },
+        )
+        start = 0
+        state = None
+
+    model.train()
+    optimizer = torch.optim.SGD(
+        model.parameters(), lr=schedule.lr(min(start, training.iterations - 1)), momentum=training.momentum,
+        weight_decay=training.weight_decay,
+    )
+    dtype = amp_dtype(training, device)
+    scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
+    if state is not None:
+        ckpt.restore_momentum(model, optimizer, ckpt.read_momentum(folder), folder / ckpt.OPTIMIZER_FILE)
+        if state.get("grad_scaler") and scaler.is_enabled():
+            scaler.load_state_dict(state["grad_scaler"])
+        ckpt.restore_rng_state(state["rng"])
+    setup.dataset.normalisation = normalisation
+
+    metadata = {
+        "training": json.dumps(training.to_dict(), sort_keys=True),
+        "projection": json.dumps(setup.identity.get("project", {}), sort_keys=True),
+        "data": json.dumps({k: setup.identity.get(k) for k in ("version", "split")}, sort_keys=True),
+    }
+
+    def checkpoint(iteration: int, last_entry: dict[str, Any]) -> None:
+        state_out = {
+            "iteration": iteration,
+            "lr": schedule.lr(iteration) if iteration < training.iterations else None,
+            "sampler": {
+                **order.position(iteration, training.batch_size),
+                "seed": training.seed,
+                "num_items": len(setup.dataset),
+                "batch_size": training.batch_size,
+            },
+            "rng": ckpt.rng_state(),
+            "grad_scaler": scaler.state_dict() if scaler.is_enabled() else None,
+            "last_log": last_entry,
+        }
+        ckpt.save_training_checkpoint(
+            out, model, optimizer, state_out, metadata={**metadata, "iteration": str(iteration)}
+        )
+
+    log = TrainingLog(out, start)
+    entries: list[dict[str, Any]] = []
+    bar = tqdm(
+        total=training.iterations,
+        initial=start,
+        desc="train",
+        unit="it",
+        disable=not setup.progress,
+        dynamic_ncols=True,
+    )
+    session_start = time.perf_counter()
+    try:
+        tick = time.perf_counter()
+        stream = batches(setup.dataset, order, training.batch_size, start, training.iterations, setup.workers)
+        for iteration, (images, targets) in zip(range(start, training.iterations), stream, strict=True):
+            lr = schedule.lr(iteration)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            images = images.to(device, non_blocking=True)
+            targets = [t.to(device) for t in targets] if device.type != "cpu" else targets
+            with torch.autocast(device_type=device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+                losses = model(images, targets)
+            total = sum(losses.values())
+            values = {name: value.detach().item() for name, value in losses.items()}
+            if not torch.isfinite(total):
+                raise TrainingError(
+                    f"iteration {iteration}: the loss is not finite ({values}); the last checkpoint is intact "
+                    f"(lower --lr, or check the data)"
+                )
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(total).backward()
+            scaler.unscale_(optimizer)
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), training.grad_clip_norm)
+            scaler.step(optimizer)
+            scaler.update()
+
+            now = time.perf_counter()
+            entry = {
+                "iteration": iteration,
+                "lr": lr,
+                **values,
+                "loss": total.detach().item(),
+                "grad_norm": float(grad_norm),
+                "time": round(now - tick, 4),
+                "elapsed": round(now - session_start, 3),
+            }
+            tick = now
+            log.write(entry)
+            entries.append(entry)
+            bar.update(1)
+            bar.set_postfix(loss=f"{entry['loss']:.4f}", lr=f"{lr:.3g}")
+            done = iteration + 1
+            if done % training.checkpoint_every == 0 or done == training.iterations:
+                checkpoint(done, entry)
+    finally:
+        bar.close()
+        log.close()
+
+    final = out / FINAL_MODEL
+    _save_final(final, model, {**metadata, "iteration": str(training.iterations)})
+    if entries:
+        rate = len(entries) / max(entries[-1]["elapsed"], 1e-9)
+        mean_last = sum(e["loss"] for e in entries[-10:]) / len(entries[-10:])
+        setup.echo(f"trained iterations {start}..{training.iterations - 1} ({rate:.3g} it/s); "
+                   f"mean loss of the last {len(entries[-10:])}: {mean_last:.4f}; model: {final}")
+    return TrainingOutcome(start_iteration=start, iterations=training.iterations, final_model=final, entries=entries)

@@ -1,0 +1,150 @@
+"""From the options of `lptpipe train` to a checked TrainingSetup (or a clear error before any work).
+
+A fresh run takes the model config by name or path, its training protocol from manifests/training.toml,
+the projection and accumulation from manifests/stages.toml, then --set overrides, then the explicit
+options. A --resume takes all of these from the run's run.json, and an option given again must agree
+with it (checkpoint_every, device and workers may change; they do not change the numbers).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from lptpipe.errors import ConfigError
+from lptpipe.manifests import load_manifest
+from lptpipe.pipeline.params import apply_overrides
+from lptpipe.training.config import TrainingConfig, load_training_config
+from lptpipe.training.loop import TrainingSetup, resolve_device
+from lptpipe.training.run_dir import check_fresh_out, check_same_run, read_run
+
+# Training parameters that do not change what a run computes: not part of its identity.
+NOT_IDENTITY = ("checkpoint_every",)
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    out: Path
+    data: Path | None = None
+    version: str | None = None
+    split: str | None = None
+    config: str | None = None
+    iters: int | None = None
+    batch_size: int | None = None
+    lr: float | None = None
+    device: str = "cpu"
+    resume: bool = False
+    seed: int | None = None
+    workers: int = 0
+    threads: int | None = None
+    checkpoint_every: int | None = None
+    init_imagenet: Path | None = None
+    overrides: tuple[str, ...] = ()
+    progress: bool = True
+
+
+def _pipeline_sections() -> dict[str, dict[str, Any]]:
+    stages = load_manifest("stages.toml")
+    return {"project": dict(stages["project"]), "accumulate": dict(stages["accumulate"])}
+
+
+def _explicit(options: TrainOptions) -> dict[str, Any]:
+    given = {
+        "iterations": options.iters,
+        "batch_size": options.batch_size,
+        "lr": options.lr,
+        "seed": options.seed,
+        "checkpoint_every": options.checkpoint_every,
+    }
+    return {k: v for k, v in given.items() if v is not None}
+
+
+def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple[TrainingSetup, bool]:
+    """The run to do and whether it resumes; every user error is raised here, before any training."""
+    from lptpipe.data.nuscenes import NuScenesReader
+    from lptpipe.geometry.projection import ProjectionParams
+    from lptpipe.model.config import ModelConfig, load_model_config
+    from lptpipe.training.data import TripletDataset, split_samples
+
+    out = Path(options.out)
+    saved = read_run(out)
+    resume = options.resume
+    has_checkpoint = (out / "checkpoints" / "latest.json").is_file()
+    if resume:
+        if saved is None:
+            raise ConfigError(f"--resume: {out} holds no training run (no run.json); start one without --resume")
+        if not has_checkpoint:
+            raise ConfigError(f"--resume: {out} has no checkpoint yet; start the run again without --resume")
+        ident = saved["identity"]
+        data = Path(options.data) if options.data is not None else Path(ident["data"])
+        version = options.version or ident["version"]
+        split = options.split or ident["split"]
+        model_base = load_model_config(options.config) if options.config else ModelConfig.from_dict(ident["model"])
+        training_base = TrainingConfig.from_dict(saved["training"], f"{out / 'run.json'}")
+        sections = {"project": dict(ident["project"]), "accumulate": {"num_scans": ident["num_scans"]}}
+        init_imagenet = options.init_imagenet if options.init_imagenet is not None else ident["init_imagenet"]
+    else:
+        if saved is not None and has_checkpoint:
+            raise ConfigError(
+                f"{out}: already holds a training run with checkpoints; "
+                "pass --resume to continue it, or use a new --out"
+            )
+        if saved is None:
+            check_fresh_out(out)
+        missing = [name for name, v in (("--data", options.data), ("--version", options.version),
+                                        ("--config", options.config)) if v is None]
+        if missing:
+            raise ConfigError(f"a new training run needs {', '.join(missing)}")
+        data, version, split = Path(options.data), options.version, options.split or "train"
+        model_base = load_model_config(options.config)
+        training_base = load_training_config(model_base.name)
+        sections = _pipeline_sections()
+        init_imagenet = options.init_imagenet
+
+    params = apply_overrides(
+        {"model": model_base.to_dict(), "training": training_base.to_dict(), **sections}, options.overrides
+    )
+    model_config = ModelConfig.from_dict(params["model"])
+    training = TrainingConfig.from_dict({**params["training"], **_explicit(options)}, "training options")
+    projection = ProjectionParams.from_mapping(params["project"])
+    num_scans = params["accumulate"]["num_scans"]
+    if isinstance(num_scans, bool) or not isinstance(num_scans, int) or num_scans < 1:
+        raise ConfigError(f"accumulate.num_scans must be a positive integer, got {num_scans!r}")
+    if init_imagenet is not None and not resume and not Path(init_imagenet).is_file():
+        raise ConfigError(f"{init_imagenet}: --init-imagenet file not found")
+
+    resolve_device(options.device)
+    reader = NuScenesReader(data, version)
+    keys = split_samples(reader, split)
+    identity = {
+        "data": str(Path(data).resolve()),
+        "version": version,
+        "split": split,
+        "model": model_config.to_dict(),
+        "training": {k: v for k, v in training.to_dict().items() if k not in NOT_IDENTITY},
+        "project": params["project"],
+        "num_scans": num_scans,
+        "init_imagenet": str(Path(init_imagenet).resolve()) if init_imagenet is not None else None,
+    }
+    if saved is not None:
+        check_same_run(out, saved, identity)
+    dataset = TripletDataset(
+        reader, keys, projection, num_scans, (model_config.input_height, model_config.input_width)
+    )
+    setup = TrainingSetup(
+        out=out,
+        dataset=dataset,
+        model_config=model_config,
+        training=training,
+        identity=identity,
+        device=options.device,
+        workers=options.workers,
+        threads=options.threads,
+        init_imagenet=Path(init_imagenet) if init_imagenet is not None and not resume else None,
+        progress=options.progress,
+        echo=echo,
+    )
+    return setup, resume
+

@@ -1,0 +1,224 @@
+"""The infer stage's model backend: checkpoint resolution, device checks, back to the native size with compact
+ids, and the real pipeline (`lptpipe run --backend model`) on a synthetic mini scene with a random-init lite
+checkpoint: it runs, its outputs obey the invariants, it is byte-identical run to run, and a new checkpoint reruns
+infer and the stages after it only."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import lptpipe.inference.model_backend as model_backend
+from lptpipe.cli import app
+from lptpipe.errors import ConfigError, LptpipeError
+from lptpipe.geometry.projection import ProjectionParams
+from lptpipe.inference.backend import TripletInput
+from lptpipe.inference.model_backend import (
+    ModelBackend,
+    compact_instances,
+    prediction_to_native,
+    resolve_checkpoint,
+)
+from lptpipe.model.checkpoint import save_checkpoint
+from lptpipe.model.config import load_model_config
+from lptpipe.model.efficientlpt import PanopticPrediction, build_efficientlpt
+from lptpipe.model.normalisation import normalisation_from_images
+from lptpipe.model.sample import triplet_sample
+from lptpipe.pipeline.params import load_stage_defaults
+
+SCENE = "scene-0103"
+STAGES = ("accumulate", "project", "infer", "backproject", "segregate", "stitch")
+
+
+@pytest.fixture(scope="module")
+def samples(mini_reader):
+    scene = mini_reader.scene(SCENE)
+    params = ProjectionParams.from_mapping(load_stage_defaults()["project"])
+    return [triplet_sample(scene, t, params) for t in range(len(scene.keyframes))]
+
+
+def make_checkpoint(path: Path, samples, seed: int) -> Path:
+    torch.manual_seed(seed)
+    normalisation = normalisation_from_images([image for image, _ in samples])
+    save_checkpoint(path, build_efficientlpt(load_model_config("efficientlpt-lite"), normalisation))
+    return path
+
+
+@pytest.fixture(scope="module")
+def checkpoint(samples, tmp_path_factory) -> Path:
+    return make_checkpoint(tmp_path_factory.mktemp("model") / "random-lite.safetensors", samples, seed=0)
+
+
+def triplet_inputs(samples, indices) -> list[TripletInput]:
+    return [
+        TripletInput(scene=SCENE, triplet=i, image=samples[i][0], pixel_point=np.zeros(1), ground_truth=None)
+        for i in indices
+    ]
+
+
+# Resolution and settings ----------------------------------------------------------------------------------------
+
+
+def test_resolve_checkpoint(tmp_path: Path, checkpoint: Path, monkeypatch) -> None:
+    assert resolve_checkpoint(str(checkpoint)) == checkpoint.resolve()
+    with pytest.raises(ConfigError, match=r"absent.safetensors: model checkpoint not found \(--checkpoint\)"):
+        resolve_checkpoint(tmp_path / "absent.safetensors")
+    monkeypatch.setattr(model_backend, "DEFAULT_CHECKPOINT", tmp_path / "assets" / "efficientlpt-lite.safetensors")
+    with pytest.raises(ConfigError, match=r"efficientlpt-lite.safetensors: the shipped .* pass --checkpoint"):
+        resolve_checkpoint(None)
+    monkeypatch.setattr(model_backend, "DEFAULT_CHECKPOINT", checkpoint)
+    assert resolve_checkpoint(None) == checkpoint
+
+
+def test_the_shipped_checkpoint_lives_in_the_package_assets() -> None:
+    import lptpipe
+
+    expected = Path(lptpipe.__file__).resolve().parent / "assets" / "efficientlpt-lite.safetensors"
+    assert model_backend.DEFAULT_CHECKPOINT == expected
+
+
+def test_device_and_autocast_settings_are_checked(checkpoint: Path) -> None:
+    with pytest.raises(ConfigError, match=r"autocast = true needs infer\.device = cuda"):
+        ModelBackend.from_checkpoint(str(checkpoint), device="cpu", autocast=True)
+    with pytest.raises(ConfigError, match=r"infer\.device must be 'cpu' or 'cuda'"):
+        ModelBackend.from_checkpoint(str(checkpoint), device="tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="no usable CUDA device"):
+            ModelBackend.from_checkpoint(str(checkpoint), device="cuda")
+    backend = ModelBackend.from_checkpoint(str(checkpoint))
+    assert backend.name == "model" and not backend.needs_ground_truth()
+    assert backend.raw_inputs() == [checkpoint.resolve()]
+    assert not backend.model.training
+
+
+# Back to the native size -------------------------------------------------------------------------------------------
+
+
+def test_compact_instances_drops_vanished_ids_and_keeps_order() -> None:
+    semantic = np.array([[4, 4, 7, 11], [0, 8, 8, 16]], dtype=np.int64)
+    instance = np.array([[2, 2, 4, 0], [0, 5, 5, 0]], dtype=np.int64)  # ids 1 and 3 vanished
+    out = compact_instances(semantic, instance, np.array([7, 4, 1, 7, 8]), np.array([0.9, 0.8, 0.7, 0.6, 0.5]))
+    out.validate()
+    np.testing.assert_array_equal(out.instance, [[1, 1, 2, 0], [0, 3, 3, 0]])
+    np.testing.assert_array_equal(out.instance_class, [4, 7, 8])
+    np.testing.assert_allclose(out.instance_score, [0.8, 0.6, 0.5])
+    assert (out.semantic.dtype, out.instance.dtype, out.instance_class.dtype, out.instance_score.dtype) == (
+        np.uint8, np.uint16, np.uint8, np.float32)
+
+
+def test_prediction_to_native_shrinks_masks_empty_pixels_and_recompacts() -> None:
+    # A 4 x 8 prediction (as B5's 256 x 4096 over a 128 x 2048 image) back to 2 x 4: nearest reads the odd rows
+    # and columns, so instance 1 (even pixels only) vanishes; instance 3 sits on a pixel without a point.
+    semantic = torch.full((4, 8), 11, dtype=torch.int64)
+    instance = torch.zeros((4, 8), dtype=torch.int64)
+    semantic[0, 0], instance[0, 0] = 4, 1
+    semantic[1, 1:4], instance[1, 1:4] = 7, 2
+    semantic[3, 7], instance[3, 7] = 8, 3
+    semantic[3, 5], instance[3, 5] = 4, 4
+    prediction = PanopticPrediction(semantic, instance, torch.tensor([4, 7, 8, 4]), torch.tensor([0.9, 0.8, 0.7, 0.6]))
+    image = np.zeros((5, 2, 4), dtype=np.float32)
+    image[0] = 10.0
+    image[0, 1, 3] = -1.0  # empty: where instance 3 lands
+    out = prediction_to_native(prediction, image)
+    np.testing.assert_array_equal(out.semantic, [[7, 7, 11, 11], [11, 11, 4, 0]])
+    np.testing.assert_array_equal(out.instance, [[1, 1, 0, 0], [0, 0, 2, 0]])
+    np.testing.assert_array_equal(out.instance_class, [7, 4])
+    np.testing.assert_allclose(out.instance_score, [0.8, 0.6])
+
+
+def test_infer_gives_valid_native_panoptic_images_deterministically(samples, checkpoint: Path) -> None:
+    backend = ModelBackend.from_checkpoint(str(checkpoint))
+    batch = triplet_inputs(samples, [1, 4])
+    first = backend.infer(batch)
+    second = backend.infer(batch)
+    assert len(first) == 2 and backend.infer([]) == []
+    total = 0
+    for out, again, item in zip(first, second, batch, strict=True):
+        out.validate()
+        assert out.semantic.shape == out.instance.shape == item.image.shape[1:]
+        assert (out.semantic.dtype, out.instance.dtype) == (np.uint8, np.uint16)
+        k = out.num_instances
+        total += k
+        assert sorted(set(np.unique(out.instance)) - {0}) == list(range(1, k + 1))
+        empty = item.image[0] < 0
+        assert (out.semantic[empty] == 0).all() and (out.instance[empty] == 0).all()
+        thing = (out.semantic >= 1) & (out.semantic <= 10)
+        np.testing.assert_array_equal(thing, out.instance > 0)
+        assert ((out.instance_score > 0) & (out.instance_score <= 1)).all()
+        for field in ("semantic", "instance", "instance_class", "instance_score"):
+            np.testing.assert_array_equal(getattr(out, field), getattr(again, field))
+    assert total > 0  # a random network at score threshold 0 claims instances: the checks above had work to do
+
+
+# Through the pipeline -------------------------------------------------------------------------------------------------
+
+
+def cli(*args) -> tuple[int, str]:
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    if isinstance(result.exception, LptpipeError):
+        return 2, result.output + f"error: {result.exception}"
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        raise result.exception
+    return result.exit_code, result.output
+
+
+def run_model(data: Path, work: Path, checkpoint: Path) -> tuple[int, str]:
+    return cli("run", "--data", data, "--version", "v1.0-mini", "--scene", SCENE, "--work", work,
+               "--backend", "model", "--checkpoint", checkpoint, "--quiet")
+
+
+def check_infer_output(work: Path, samples) -> int:
+    """Invariants of every triplet's panoptic image in infer.parquet; returns the number of instances."""
+    from lptpipe.pipeline.parquet_io import RowGroupReader
+    from stages import infer, project
+
+    height, width = project.image_size(work / SCENE / "project.parquet")
+    total = 0
+    with RowGroupReader(work / SCENE / "infer.parquet", infer.SCHEMA) as reader:
+        assert reader.num_row_groups == len(samples)
+        for t in range(reader.num_row_groups):
+            panoptic = infer.panoptic_from_columns(reader.read_row_group(t), height, width)  # compact ids or error
+            panoptic.validate()
+            semantic, instance = panoptic.semantic, panoptic.instance
+            assert (instance[semantic == 0] == 0).all() and (instance[semantic >= 11] == 0).all()
+            assert (instance[(semantic >= 1) & (semantic <= 10)] > 0).all()
+            assert ((panoptic.instance_class >= 1) & (panoptic.instance_class <= 10)).all()
+            empty = samples[t][0][0] < 0
+            assert (semantic[empty] == 0).all()
+            total += panoptic.num_instances
+    return total
+
+
+def test_model_backend_through_the_pipeline(mini_root: Path, samples, checkpoint: Path, tmp_path: Path) -> None:
+    from lptpipe.workdir import RunSettings, execute
+
+    checkpoint = Path(shutil.copy(checkpoint, tmp_path / "model.safetensors"))  # this test rewrites it
+    first, second = tmp_path / "first", tmp_path / "second"
+    code, output = run_model(mini_root, first, checkpoint)
+    assert code == 0, output
+    assert check_infer_output(first, samples) > 0
+    code, output = run_model(mini_root, second, checkpoint)
+    assert code == 0, output
+    for stage in STAGES:
+        assert (first / SCENE / f"{stage}.parquet").read_bytes() == (second / SCENE / f"{stage}.parquet").read_bytes()
+
+    settings = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=(SCENE,),
+                           overrides=("infer.backend=model",), checkpoint=str(checkpoint))
+    unchanged = execute(first, settings, show_progress=False)
+    assert unchanged.ok and set(unchanged.scene(SCENE).statuses().values()) == {"skipped"}
+    # Another network in the same file: the checkpoint's digest is in infer's fingerprint.
+    before = (first / SCENE / "infer.parquet").read_bytes()
+    make_checkpoint(checkpoint, samples, seed=1)
+    rerun = execute(first, settings, show_progress=False)
+    assert rerun.ok
+    assert rerun.scene(SCENE).statuses() == {
+        "accumulate": "skipped", "project": "skipped",
+        "infer": "ran", "backproject": "ran", "segregate": "ran", "stitch": "ran",
+    }
+    assert (first / SCENE / "infer.parquet").read_bytes() != before
+    check_infer_output(first, samples)

@@ -1,0 +1,193 @@
+"""EfficientLPT checkpoints: round trip, metadata, and a clear error for every file that does not fit; nothing is
+ever unpickled."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pickle
+import re
+import stat
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from lptpipe.errors import ConfigError
+from lptpipe.model.checkpoint import (
+    FORMAT,
+    load_checkpoint,
+    read_checkpoint_config,
+    read_checkpoint_metadata,
+    save_checkpoint,
+)
+from lptpipe.model.config import load_model_config
+from lptpipe.model.efficientlpt import EfficientLPT, build_efficientlpt
+from lptpipe.model.normalisation import Normalisation
+
+NORMALISATION = Normalisation((12.3, 22.6, 1.3, -4.1, -0.7), (12.4, 21.0, 10.0, 13.5, 1.7))
+
+
+@pytest.fixture(scope="module")
+def model() -> EfficientLPT:
+    torch.manual_seed(0)
+    net = build_efficientlpt(load_model_config("efficientlpt-lite"), NORMALISATION)
+    # Non-default BatchNorm statistics, so the round trip is seen to carry buffers too.
+    net.train()
+    with torch.no_grad():
+        net.dense(torch.randn(2, 5, 64, 256, generator=torch.Generator().manual_seed(1)))
+    return net.eval()
+
+
+@pytest.fixture(scope="module")
+def saved(model, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("ckpt") / "lite.safetensors"
+    save_checkpoint(path, model, metadata={"iteration": "1200", "data": "synthetic mini"})
+    return path
+
+
+def stored(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    with safe_open(str(path), framework="pt") as f:
+        return {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
+
+
+def test_round_trip_gives_identical_weights_and_outputs(model, saved) -> None:
+    loaded = load_checkpoint(saved)
+    assert not loaded.training
+    assert loaded.config == model.config and loaded.normalisation == model.normalisation
+    original, restored = model.state_dict(), loaded.state_dict()
+    assert original.keys() == restored.keys()
+    assert all(torch.equal(original[k], restored[k]) for k in original)
+    assert float(loaded.dense.backbone.pcm.range_mean) == pytest.approx(NORMALISATION.range_mean)
+    image = torch.randn(1, 5, 64, 1024, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        a, b = model(image)[0], loaded(image)[0]
+    for field in ("semantic", "instance", "instance_class", "instance_score"):
+        assert torch.equal(getattr(a, field), getattr(b, field))
+
+
+def test_metadata_holds_config_normalisation_and_the_callers_keys(model, saved) -> None:
+    metadata = read_checkpoint_metadata(saved)
+    assert metadata["format"] == FORMAT and metadata["format_version"] == "1"
+    assert metadata["iteration"] == "1200" and metadata["data"] == "synthetic mini"
+    assert json.loads(metadata["config"]) == model.config.to_dict()
+    assert json.loads(metadata["normalisation"]) == NORMALISATION.to_dict()
+    assert read_checkpoint_config(saved) == (model.config, NORMALISATION)
+    # Written like any other file (safetensors alone would make it 0600) and atomically (no temp left).
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(saved.stat().st_mode) == 0o666 & ~umask
+    assert [p.name for p in saved.parent.iterdir()] == [saved.name]
+    with pytest.raises(ValueError, match="reserved"):
+        save_checkpoint(saved.parent / "x.safetensors", model, metadata={"config": "{}"})
+    with pytest.raises(ValueError, match="strings to strings"):
+        save_checkpoint(saved.parent / "x.safetensors", model, metadata={"iteration": 3})
+
+
+def test_loading_leaves_the_callers_rng_alone(saved) -> None:
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    load_checkpoint(saved)
+    assert torch.equal(torch.rand(3), expected)
+
+
+def test_missing_and_foreign_files(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"absent.safetensors: checkpoint file not found"):
+        load_checkpoint(tmp_path / "absent.safetensors")
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(b"\x00\x01 definitely not a checkpoint")
+    with pytest.raises(ConfigError, match=r"garbage.safetensors: not a safetensors file"):
+        load_checkpoint(garbage)
+    plain = tmp_path / "plain.safetensors"
+    save_file({"w": torch.zeros(2)}, str(plain))
+    with pytest.raises(ConfigError, match=r"plain\.safetensors: a safetensors file but not an lptpipe"):
+        read_checkpoint_metadata(plain)
+
+
+class _Tripwire:
+    """Unpickling this writes a file: the test shows that no checkpoint reader ever unpickles."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.write_text, (self.marker, "unpickled"))
+
+
+def test_a_pickle_is_refused_without_being_unpickled(tmp_path: Path) -> None:
+    marker = tmp_path / "marker"
+    for name, writer in (
+        ("torch.pt", lambda p: torch.save({"weights": _Tripwire(marker)}, p)),
+        ("raw.safetensors", lambda p: p.write_bytes(pickle.dumps(_Tripwire(marker)))),
+    ):
+        path = tmp_path / name
+        writer(path)
+        assert not marker.exists()
+        for reader in (load_checkpoint, read_checkpoint_metadata, read_checkpoint_config):
+            with pytest.raises(ConfigError, match="not a safetensors file"):
+                reader(path)
+        assert not marker.exists()
+
+
+def test_missing_unexpected_and_misshaped_tensors_are_named(saved, tmp_path: Path) -> None:
+    tensors, metadata = stored(saved)
+    names = sorted(tensors)
+    dropped = {k: v for k, v in tensors.items() if k not in names[:2]}
+    path = tmp_path / "missing.safetensors"
+    save_file(dropped, str(path), metadata=metadata)
+    with pytest.raises(ConfigError, match=rf"2 tensor\(s\) missing: {names[0]}, {names[1]}"):
+        load_checkpoint(path)
+
+    extra = dict(tensors, **{"head.surprise": torch.zeros(3)})
+    path = tmp_path / "extra.safetensors"
+    save_file(extra, str(path), metadata=metadata)
+    with pytest.raises(ConfigError, match=r"1 unexpected tensor\(s\): head.surprise"):
+        load_checkpoint(path)
+
+    name = "roi_heads.box_heads.0.fc1.weight"
+    reshaped = dict(tensors, **{name: torch.zeros(7, 7)})
+    path = tmp_path / "shape.safetensors"
+    save_file(reshaped, str(path), metadata=metadata)
+    expected = re.escape(f"wrong shape: {name} [7, 7] (model {list(tensors[name].shape)})")
+    with pytest.raises(ConfigError, match=expected):
+        load_checkpoint(path)
+
+    kind = dict(tensors, **{name: tensors[name].to(torch.int32)})
+    path = tmp_path / "kind.safetensors"
+    save_file(kind, str(path), metadata=metadata)
+    with pytest.raises(ConfigError, match=rf"float / integer type.*{name}"):
+        load_checkpoint(path)
+
+
+def test_other_or_broken_configs(model, saved, tmp_path: Path) -> None:
+    tensors, metadata = stored(saved)
+    # The lite weights under the B5 config: every tensor of the wrong size or missing.
+    b5 = dict(metadata, config=json.dumps(load_model_config("efficientlpt-b5").to_dict()))
+    path = tmp_path / "b5.safetensors"
+    save_file(tensors, str(path), metadata=b5)
+    with pytest.raises(ConfigError, match=r"do not fit the network its config describes \(efficientlpt-b5\)"):
+        load_checkpoint(path)
+    # A config this lptpipe does not know.
+    config = model.config.to_dict()
+    config["htc"]["cascade_depth"] = 4
+    path = tmp_path / "newer.safetensors"
+    save_file(tensors, str(path), metadata=dict(metadata, config=json.dumps(config)))
+    with pytest.raises(ConfigError, match=r"newer.safetensors: .*\[htc\]: unknown field\(s\) cascade_depth"):
+        load_checkpoint(path)
+    path = tmp_path / "json.safetensors"
+    save_file(tensors, str(path), metadata=dict(metadata, normalisation="{mean"))
+    with pytest.raises(ConfigError, match="'normalisation' is not valid JSON"):
+        load_checkpoint(path)
+    path = tmp_path / "version.safetensors"
+    save_file(tensors, str(path), metadata=dict(metadata, format_version="9"))
+    with pytest.raises(ConfigError, match="format version '9'"):
+        load_checkpoint(path)
+    # The caller expects another config than the checkpoint holds.
+    other = dataclasses.replace(model.config, fpn_channels=96)
+    with pytest.raises(ConfigError, match=r"differs from the expected 'efficientlpt-lite': fpn_channels: 64 vs 96"):
+        load_checkpoint(saved, expected_config=other)
+    assert load_checkpoint(saved, expected_config=model.config).config == model.config
