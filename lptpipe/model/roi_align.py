@@ -26,7 +26,7 @@ try:  # pragma: no cover - depends on the environment
 except ImportError:  # torchvision is optional
     _torchvision_roi_align = None
 
-# Bounds the gathered temporary (channels x RoIs x samples) of the plain-torch path to about 16 MB per corner.
+# Bounds the sampled temporary (channels x RoIs x samples) of the plain-torch path to about 16 MB.
 _MAX_CHUNK_ELEMENTS = 1 << 22
 # mmdet's level mapping adds this inside the log so that sqrt(wh) exactly at a level boundary maps upwards.
 _LEVEL_EPS = 1e-6
@@ -51,27 +51,15 @@ def _check(features: torch.Tensor, rois: torch.Tensor) -> None:
         raise ValueError(f"roi_align: rois must be (R, 5) [image, x1, y1, x2, y2], got {tuple(rois.shape)}")
 
 
-def _axis_taps(coords: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Bilinear taps along one axis: (low index, high index, low weight, high weight).
-
-    Bilinear weights and the "too far outside" rule both factor into a row part and a column part, so a 2-D
-    sample's four corner weights are products of these.
-    """
-    valid = (coords >= -1.0) & (coords <= size)
-    coords = coords.clamp(min=0)
-    low = coords.floor().long()
-    at_edge = low >= size - 1
-    low = torch.where(at_edge, torch.full_like(low, size - 1), low)
-    high = torch.where(at_edge, low, low + 1)
-    coords = torch.where(at_edge, low.to(coords.dtype), coords)
-    frac = coords - low.to(coords.dtype)
-    valid = valid.to(coords.dtype)
-    return low, high, (1 - frac) * valid, frac * valid
+def _normalised(coords: torch.Tensor, size: int) -> torch.Tensor:
+    """Feature coordinates (pixel centres at integers) as grid_sample's [-1, 1] with align_corners=True."""
+    if size == 1:
+        return torch.zeros_like(coords)
+    return coords * (2.0 / (size - 1)) - 1.0
 
 
 def _align_one_grid(
-    rows: torch.Tensor,
-    width: int,
+    image: torch.Tensor,
     y1: torch.Tensor,
     x1: torch.Tensor,
     bin_h: torch.Tensor,
@@ -79,12 +67,14 @@ def _align_one_grid(
     grid: tuple[int, int],
     output_size: tuple[int, int],
 ) -> torch.Tensor:
-    """RoIAlign of r RoIs with a fixed sampling grid on one image given as (H * W, C) rows: (r, C, out_h, out_w).
+    """RoIAlign of r RoIs with a fixed sampling grid on one (1, C, H, W) image: (r, C, out_h, out_w).
 
-    Channels-last rows make each bilinear tap one contiguous gather of C values.
+    Every sample point of every RoI goes into one grid_sample call (bilinear, border padding, which is
+    RoIAlign's clamping onto the border for samples within one pixel outside the map); samples further
+    out are zeroed by a mask, as RoIAlign gives them 0. grid_sample's fused kernels, forward and
+    backward, are several times faster than gathering the four taps by hand.
     """
-    height = rows.shape[0] // width
-    channels = rows.shape[1]
+    _, channels, height, width = image.shape
     out_h, out_w = output_size
     grid_h, grid_w = grid
     r = y1.shape[0]
@@ -95,20 +85,17 @@ def _align_one_grid(
     ix = torch.arange(grid_w, device=y1.device, dtype=dtype)[None, None, :]
     bh = bin_h[:, None, None]
     bw = bin_w[:, None, None]
-    ys = y1[:, None, None] + ph * bh + (iy + 0.5) * bh / grid_h  # (r, out_h, grid_h)
-    xs = x1[:, None, None] + pw * bw + (ix + 0.5) * bw / grid_w  # (r, out_w, grid_w)
-    y_low, y_high, wy_low, wy_high = _axis_taps(ys, height)
-    x_low, x_high, wx_low, wx_high = _axis_taps(xs, width)
-    total = None
-    for y_idx, wy in ((y_low, wy_low), (y_high, wy_high)):
-        for x_idx, wx in ((x_low, wx_low), (x_high, wx_high)):
-            index = y_idx[:, :, :, None, None] * width + x_idx[:, None, None, :, :]
-            weight = (wy[:, :, :, None, None] * wx[:, None, None, :, :]).to(rows.dtype)
-            values = rows.index_select(0, index.reshape(-1)).view(r, out_h, grid_h, out_w, grid_w, channels)
-            term = values * weight[..., None]
-            total = term if total is None else total + term
-    pooled = total.sum(dim=(2, 4)) / (grid_h * grid_w)  # (r, out_h, out_w, C)
-    return pooled.permute(0, 3, 1, 2)
+    ys = (y1[:, None, None] + ph * bh + (iy + 0.5) * bh / grid_h).reshape(r, out_h * grid_h)
+    xs = (x1[:, None, None] + pw * bw + (ix + 0.5) * bw / grid_w).reshape(r, out_w * grid_w)
+    inside = ((ys >= -1.0) & (ys <= height))[:, :, None] & ((xs >= -1.0) & (xs <= width))[:, None, :]
+    sample_grid = torch.stack(
+        torch.broadcast_tensors(_normalised(xs, width)[:, None, :], _normalised(ys, height)[:, :, None]), dim=-1
+    )  # (r, out_h * grid_h, out_w * grid_w, 2) as (x, y)
+    sample_grid = sample_grid.reshape(1, r * out_h * grid_h, out_w * grid_w, 2).to(image.dtype)
+    values = nn.functional.grid_sample(image, sample_grid, mode="bilinear", padding_mode="border", align_corners=True)
+    values = values.view(channels, r, out_h * grid_h, out_w * grid_w) * inside.to(image.dtype)
+    pooled = values.view(channels, r, out_h, grid_h, out_w, grid_w).mean(dim=(3, 5))
+    return pooled.permute(1, 0, 2, 3)
 
 
 def roi_align_torch(
@@ -151,9 +138,8 @@ def roi_align_torch(
     # An empty RoI has no samples: it keeps its zeros.
     has_samples = (grid_h > 0) & (grid_w > 0)
     grid_key = torch.where(has_samples, grid_h * (int(grid_w.max()) + 1) + grid_w, -1)
-    width = features.shape[3]
     for image in torch.unique(image_index[has_samples]).tolist():
-        rows = features[image].permute(1, 2, 0).reshape(-1, channels)  # (H * W, C), channels last
+        one_image = features[image : image + 1]
         in_image = has_samples & (image_index == image)
         for key in torch.unique(grid_key[in_image]).tolist():
             members = torch.nonzero(in_image & (grid_key == key)).flatten()
@@ -162,7 +148,7 @@ def roi_align_torch(
             for start in range(0, members.shape[0], per_chunk):
                 chunk = members[start : start + per_chunk]
                 output[chunk] = _align_one_grid(
-                    rows, width, y1[chunk], x1[chunk], bin_h[chunk], bin_w[chunk], grid, (out_h, out_w)
+                    one_image, y1[chunk], x1[chunk], bin_h[chunk], bin_w[chunk], grid, (out_h, out_w)
                 )
     return output
 
