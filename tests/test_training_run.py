@@ -189,6 +189,53 @@ def test_killed_run_resumes_where_it_stopped_and_matches_an_uninterrupted_one(tm
     assert sorted(p.name for p in (killed / "checkpoints").iterdir()) == ["iter_0000008", "latest.json"]
 
 
+def test_resume_may_change_the_schedule_ahead_but_never_behind(tmp_path, mini_root, tiny_config):
+    """A run of 6 iterations, lengthened to 10 with a new lr step at 8, equals a run of 10 with that step."""
+    ahead = ("training.lr_steps=[7]", "training.lr=0.02")
+    new = ("training.lr_steps=[8]", "training.lr=0.02")
+    reference = tmp_path / "reference"
+    run_training(resolve(options(reference, mini_root, tiny_config, iters=10, checkpoint_every=3,
+                                 overrides=FAST + new))[0], resume=False)
+    run = tmp_path / "run"
+    run_training(resolve(options(run, mini_root, tiny_config, iters=6, checkpoint_every=3,
+                                 overrides=FAST + ahead))[0], resume=False)
+    before = (run / "run.json").read_text()
+
+    # Moving a step into the past, or ending where the run already is, is refused and changes nothing.
+    with pytest.raises(ConfigError, match=r"lr_steps \[5\] change the learning rate of iterations already"):
+        resolve(TrainOptions(out=run, resume=True, iters=10, overrides=("training.lr_steps=[5]",)))
+    with pytest.raises(ConfigError, match="has trained 6 iterations already; --iters 6 must be more"):
+        resolve(TrainOptions(out=run, resume=True, iters=6, overrides=("training.lr_steps=[8]",)))
+    with pytest.raises(ConfigError, match=r"expected a list of ints"):
+        resolve(TrainOptions(out=run, resume=True, iters=10, overrides=("training.lr_steps=[8, x]",)))
+    assert (run / "run.json").read_text() == before
+
+    messages: list[str] = []
+    setup, resume = resolve(TrainOptions(out=run, resume=True, iters=10, threads=1, progress=False,
+                                         overrides=("training.lr_steps=[8]",)), messages.append)
+    assert resume
+    run_training(setup, resume=True)
+    assert any("schedule changed at iteration 6: 6 -> 10 iterations, lr steps [7] -> [8]" in m for m in messages)
+    saved = read_run(run)
+    assert saved["training"]["iterations"] == 10 and saved["training"]["lr_steps"] == [8]
+    assert saved["schedule_changes"] == [
+        {"at_iteration": 6, "from": {"iterations": 6, "lr_steps": [7]}, "to": {"iterations": 10, "lr_steps": [8]}}
+    ]
+
+    ours, theirs = read_log(run), read_log(reference)
+    assert [e["iteration"] for e in ours] == list(range(10))
+    for a, b in zip(ours, theirs, strict=True):
+        assert {k: v for k, v in a.items() if k not in ("time", "elapsed")} == {
+            k: v for k, v in b.items() if k not in ("time", "elapsed")
+        }
+    final_a, final_b = load_file(str(run / "model.safetensors")), load_file(str(reference / "model.safetensors"))
+    assert all(torch.equal(final_a[k], final_b[k]) for k in final_a)
+
+    # A later --resume with nothing given keeps the new schedule: the run is finished.
+    setup, _ = resolve(TrainOptions(out=run, resume=True, progress=False), messages.append)
+    assert setup.training.iterations == 10 and setup.reschedule is None
+
+
 def test_background_workers_give_the_same_batches_and_losses(tmp_path, mini_root, tiny_config):
     runs = {}
     for workers in (0, 1):

@@ -88,5 +88,26 @@ def parse_value(raw: str, default: Any, name: str) -> Any:
         return value
     if isinstance(default, str):
         return raw
+    if isinstance(default, list | tuple) and all(isinstance(v, int | float) and not isinstance(v, bool)
+                                                 for v in default):
+        return _parse_number_list(raw, default, name)
     raise ConfigError(f"{name}: a {type(default).__name__} parameter cannot be set from the command line; "
                       f"edit {STAGES_MANIFEST} instead")
+
+
+def _parse_number_list(raw: str, default: list | tuple, name: str) -> list:
+    """'[3840, 5280]' (or '3840,5280', or '[]') -> a list of the default's number type (int if it is empty)."""
+    body = raw.strip()
+    if body.startswith("[") and body.endswith("]"):
+        body = body[1:-1]
+    items = [item.strip() for item in body.split(",")] if body.strip() else []
+    kind = float if any(isinstance(v, float) for v in default) else int
+    try:
+        values = [kind(item) for item in items]
+    except ValueError:
+        raise ConfigError(
+            f"{name}={raw!r}: expected a list of {kind.__name__}s such as {list(default) or [1, 2]}"
+        ) from None
+    if not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"{name}={raw!r}: expected finite numbers")
+    return values

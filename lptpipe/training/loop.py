@@ -47,6 +47,7 @@ class TrainingSetup:
     init_imagenet: Path | None = None
     progress: bool = True
     echo: Callable[[str], None] = print
+    reschedule: dict[str, Any] | None = None  # a --resume that changes the schedule's length (resolve)
 
 
 @dataclass
@@ -93,6 +94,25 @@ def amp_dtype(training: TrainingConfig, device: torch.device) -> torch.dtype | N
     return torch.float16
 
 
+def _record_reschedule(out: Path, setup: TrainingSetup, training: TrainingConfig) -> None:
+    """run.json takes the new schedule (a later --resume continues it) and keeps the history of changes."""
+    from lptpipe.training.run_dir import read_run
+
+    saved = read_run(out)
+    assert saved is not None  # resolve checked it
+    change = setup.reschedule
+    assert change is not None
+    extra = {k: v for k, v in saved.items() if k not in ("format", "identity")}
+    extra["training"] = training.to_dict()
+    extra["schedule_changes"] = [*saved.get("schedule_changes", []), change]
+    write_run(out, setup.identity, extra)
+    setup.echo(
+        f"{out}: schedule changed at iteration {change['at_iteration']}: {change['from']['iterations']} -> "
+        f"{change['to']['iterations']} iterations, lr steps {change['from']['lr_steps']} -> "
+        f"{change['to']['lr_steps']}"
+    )
+
+
 def _save_final(final: Path, model: torch.nn.Module, metadata: dict[str, str]) -> None:
     from lptpipe.model.checkpoint import save_checkpoint
 
@@ -136,6 +156,8 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
             )
         start = int(state["iteration"])
         normalisation = model.normalisation
+        if setup.reschedule is not None:
+            _record_reschedule(out, setup, training)
         if start >= training.iterations:
             setup.echo(f"{out}: the run already finished its {training.iterations} iterations; nothing to do")
             final = out / FINAL_MODEL

@@ -4,6 +4,10 @@ A fresh run takes the model config by name or path, its training protocol from m
 the projection and accumulation from manifests/stages.toml, then --set overrides, then the explicit
 options. A --resume takes all of these from the run's run.json, and an option given again must agree
 with it (checkpoint_every, device and workers may change; they do not change the numbers).
+
+The length of the schedule (--iters and training.lr_steps) may also change on a --resume, to lengthen a
+run or to shorten one whose budget ran out, as long as every iteration already trained keeps its learning
+rate: the iterations done are then exactly those of the new schedule. run.json records each change.
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ from lptpipe.training.run_dir import check_fresh_out, check_same_run, read_run
 
 # Training parameters that do not change what a run computes: not part of its identity.
 NOT_IDENTITY = ("checkpoint_every",)
+# Parameters that may change on a --resume where the iterations already done keep their learning rates.
+SCHEDULE_LENGTH = ("iterations", "lr_steps")
 
 
 @dataclass(frozen=True)
@@ -123,13 +129,18 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
         "version": version,
         "split": split,
         "model": model_config.to_dict(),
-        "training": {k: v for k, v in training.to_dict().items() if k not in NOT_IDENTITY},
+        "training": _training_identity(training.to_dict()),
         "project": params["project"],
         "num_scans": num_scans,
         "init_imagenet": str(Path(init_imagenet).resolve()) if init_imagenet is not None else None,
     }
+    reschedule = None
     if saved is not None:
-        check_same_run(out, saved, identity)
+        saved_identity = {**saved["identity"], "training": _training_identity(saved["identity"]["training"])}
+        check_same_run(out, {**saved, "identity": saved_identity}, identity)
+        if resume:
+            reschedule = check_reschedule(out, TrainingConfig.from_dict(saved["training"], str(out / "run.json")),
+                                          training)
     dataset = TripletDataset(
         reader, keys, projection, num_scans, (model_config.input_height, model_config.input_width)
     )
@@ -145,6 +156,45 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
         init_imagenet=Path(init_imagenet) if init_imagenet is not None and not resume else None,
         progress=options.progress,
         echo=echo,
+        reschedule=reschedule,
     )
     return setup, resume
 
+
+
+def _training_identity(training: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in training.items() if k not in NOT_IDENTITY + SCHEDULE_LENGTH}
+
+
+def check_reschedule(out: Path, saved: TrainingConfig, now: TrainingConfig) -> dict[str, Any] | None:
+    """None when the schedule is unchanged; else the change to record, once it is known to keep the past.
+
+    The run is at the iteration of its latest checkpoint; the steps before it must be the same in both
+    schedules (warm-up and base lr are identity, so the learning rates of iterations done are then equal).
+    """
+    from lptpipe.training import checkpointing as ckpt
+
+    if (saved.iterations, tuple(saved.lr_steps)) == (now.iterations, tuple(now.lr_steps)):
+        return None
+    folder = ckpt.latest_checkpoint(out)
+    if folder is None:
+        raise ConfigError(f"--resume: {out} has no checkpoint yet; start the run again without --resume")
+    done = int(ckpt.read_training_state(folder)["iteration"])
+    if now.iterations <= done:
+        raise ConfigError(
+            f"{out}: the run has trained {done} iterations already; --iters {now.iterations} must be more than "
+            f"that to change its schedule"
+        )
+    past_old = [s for s in saved.lr_steps if s < done]
+    past_new = [s for s in now.lr_steps if s < done]
+    if past_old != past_new:
+        raise ConfigError(
+            f"{out}: training.lr_steps {list(now.lr_steps)} change the learning rate of iterations already trained "
+            f"(the run is at iteration {done}; its steps before that were {past_old}); only steps from "
+            f"iteration {done} on may change"
+        )
+    return {
+        "at_iteration": done,
+        "from": {"iterations": saved.iterations, "lr_steps": list(saved.lr_steps)},
+        "to": {"iterations": now.iterations, "lr_steps": list(now.lr_steps)},
+    }
