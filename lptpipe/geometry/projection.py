@@ -25,6 +25,7 @@ same machine (numpy's vectorised arctan2 may differ in the last bit between CPUs
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -131,11 +132,8 @@ def point_angles(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True)
-def _bin_angles(valid, ranges, pitch, azimuth, height, width, fov_up, fov):
-    n = pitch.shape[0]
-    rows = np.empty(n, np.int32)
-    cols = np.empty(n, np.int32)
-    for i in range(n):
+def _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols):
+    for i in range(pitch.shape[0]):
         # A finite range means finite coordinates whose squares do not overflow float32.
         if not (valid[i] and np.isfinite(ranges[i])):
             rows[i] = -1
@@ -145,6 +143,14 @@ def _bin_angles(valid, ranges, pitch, azimuth, height, width, fov_up, fov):
         u = math.floor(0.5 * (np.float64(azimuth[i]) / math.pi + 1.0) * width)
         rows[i] = min(max(v, 0), height - 1)
         cols[i] = min(max(u, 0), width - 1)
+
+
+@njit(cache=True)
+def _bin_angles(valid, ranges, pitch, azimuth, height, width, fov_up, fov):
+    n = pitch.shape[0]
+    rows = np.empty(n, np.int32)
+    cols = np.empty(n, np.int32)
+    _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols)
     return rows, cols
 
 
@@ -190,6 +196,16 @@ def pixel_coordinates(
 # Per-pixel scatter and the image
 
 
+@njit(cache=True, inline="always")
+def _keep_if_closer(i, r, c, ranges, pixel_point, holder_range):
+    # Branch-free: whether a later point is closer is unpredictable, selects are cheaper than jumps.
+    # The holder's range is kept per pixel: twice as fast as looking it up through pixel_point.
+    held = holder_range[r, c]
+    closer = ranges[i] < held
+    holder_range[r, c] = ranges[i] if closer else held
+    pixel_point[r, c] = i if closer else pixel_point[r, c]
+
+
 @njit(cache=True)
 def _scatter_closest(rows, cols, ranges, valid, pixel_point, holder_range):
     """Writes each valid point into its pixel if it is strictly closer than the pixel's holder so far
@@ -203,12 +219,7 @@ def _scatter_closest(rows, cols, ranges, valid, pixel_point, holder_range):
         c = cols[i]
         if r < 0 or r >= height or c < 0 or c >= width or not np.isfinite(ranges[i]):
             return i
-        # Branch-free: whether a later point is closer is unpredictable, selects are cheaper than jumps.
-        # The holder's range is kept per pixel: twice as fast as looking it up through pixel_point.
-        held = holder_range[r, c]
-        closer = ranges[i] < held
-        holder_range[r, c] = ranges[i] if closer else held
-        pixel_point[r, c] = i if closer else pixel_point[r, c]
+        _keep_if_closer(i, r, c, ranges, pixel_point, holder_range)
     return -1
 
 
@@ -288,16 +299,6 @@ def _gather_channels(points, ranges, pixel_point):
     return image
 
 
-@njit(cache=True)
-def _project_into(rows, cols, ranges, valid, points, pixel_point, kept, image):
-    """closest_point_image and range_image in one go, into zeroed outputs (pixel_point all -1): the
-    image's range channel serves as the scatter's holder range, so no second gather of the ranges."""
-    image[0] = np.inf
-    bad = _scatter_closest(rows, cols, ranges, valid, pixel_point, image[0])
-    _finish_pixels(points, pixel_point, image, kept)
-    return bad
-
-
 def range_image(points: np.ndarray, pixel_point: np.ndarray, ranges: np.ndarray | None = None) -> np.ndarray:
     """(5, H, W) float32 image, channels [range, intensity, x, y, z] (CHANNELS) of each pixel's point.
 
@@ -316,6 +317,97 @@ def range_image(points: np.ndarray, pixel_point: np.ndarray, ranges: np.ndarray 
         raise ValueError(f"pixel_point refers to point {pixel_point.max()} but there are {n} points")
     ranges = point_ranges(points) if ranges is None else _point_array("ranges", ranges, n, np.float32)
     return _gather_channels(np.ascontiguousarray(points, dtype=np.float32), ranges, pixel_point)
+
+
+# ------------------------------------------------------------------------------------------------
+# The fused path of project_points / project_pixels
+#
+# The step functions above allocate one array per intermediate (x, y, z, planar, pitch, azimuth, valid,
+# holder range): about 4 MB per 100k-point triplet that the allocator hands back to the kernel after each
+# call, so every call pays ~900 page faults, as much CPU time as the arithmetic. The fused path computes
+# the same values in the same float32 / float64 expressions, in two numba passes around numpy's arctan2
+# (numpy's is kept: its SIMD arctan2 differs from libm's in the last bit for ~40 % of inputs on AVX-512
+# machines, which would move points across bin edges), with the intermediates in per-thread scratch
+# buffers that are reused from call to call.
+
+
+class _Scratch(threading.local):
+    """Per-thread buffers that only grow; a view of the first n elements is handed out."""
+
+    def __init__(self) -> None:
+        self.buffers: dict[str, np.ndarray] = {}
+
+    def take(self, name: str, n: int, dtype: type) -> np.ndarray:
+        buffer = self.buffers.get(name)
+        if buffer is None or buffer.shape[0] < n or buffer.dtype != dtype:
+            buffer = np.empty(max(n, 1), dtype)
+            self.buffers[name] = buffer
+        return buffer[:n]
+
+
+_scratch = _Scratch()
+
+
+@njit(cache=True)
+def _split_and_range(points, x, y, z, rho, ranges):
+    """x, y, z, sqrt(x^2 + y^2) and the range of every point, in float32 as _ranges_of / _angles_of."""
+    for i in range(points.shape[0]):
+        xi = points[i, 0]
+        yi = points[i, 1]
+        zi = points[i, 2]
+        planar = xi * xi + yi * yi
+        x[i] = xi
+        y[i] = yi
+        z[i] = zi
+        rho[i] = np.sqrt(planar)
+        ranges[i] = np.sqrt(planar + zi * zi)
+
+
+@njit(cache=True)
+def _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixel_point,
+                     holder_range, kept):
+    """_bin_angles then _closest_point_scatter (same expressions, same ties) into pixel_point (all -1) and
+    holder_range (all +inf), then the holders marked kept. Separate loops: the binning vectorises alone,
+    and one loop doing both ran at a third of the speed."""
+    _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols)
+    for i in range(rows.shape[0]):
+        if rows[i] >= 0:
+            _keep_if_closer(i, rows[i], cols[i], ranges, pixel_point, holder_range)
+    for r in range(height):
+        for c in range(width):
+            if pixel_point[r, c] >= 0:
+                kept[pixel_point[r, c]] = True
+
+
+def _fused_front(
+    points: np.ndarray, valid: np.ndarray, params: ProjectionParams, holder_range: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, cols, ranges, pixel_point, kept) of an (N, >=3) cloud; holder_range (H, W) float32 to fill
+    with each pixel's range (the image's range channel), or None to use a scratch buffer."""
+    n = points.shape[0]
+    if points.dtype != np.float32:
+        points = points.astype(np.float32)
+    x, y, z, rho = (_scratch.take(name, n, np.float32) for name in ("x", "y", "z", "rho"))
+    ranges = np.empty(n, np.float32)
+    _split_and_range(points, x, y, z, rho, ranges)
+    # In place (rho becomes the pitch, x the azimuth): two buffers fewer to bring through the cache.
+    with np.errstate(invalid="ignore", over="ignore"):
+        pitch = np.arctan2(z, rho, out=rho)
+        azimuth = np.arctan2(x, y, out=x)
+    height, width = int(params.height), int(params.width)
+    if holder_range is None:
+        holder_range = _scratch.take("holder", height * width, np.float32).reshape(height, width)
+    holder_range.fill(np.inf)
+    # Outputs allocated by numpy, which asks for huge pages on large arrays: fewer page faults than numba's
+    # allocator (a third faster on a cold cache).
+    rows, cols = np.empty(n, np.int32), np.empty(n, np.int32)
+    pixel_point = np.full((height, width), EMPTY_POINT, np.int32)
+    kept = np.zeros(n, np.bool_)
+    fov_up = math.radians(params.fov_up_deg)
+    fov = fov_up - math.radians(params.fov_down_deg)
+    _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixel_point,
+                     holder_range, kept)
+    return rows, cols, ranges, pixel_point, kept
 
 
 # ------------------------------------------------------------------------------------------------
@@ -349,19 +441,9 @@ def project_points(points: np.ndarray, valid: np.ndarray | None, params: Project
         raise ValueError(f"expected points of shape (N, 4) or wider [x, y, z, intensity, ...], got {points.shape}")
     n = points.shape[0]
     valid = np.ones(n, np.bool_) if valid is None else _point_array("valid", valid, n, np.bool_)
-    x, y, z = _coordinates(points)
-    planar_squared = _planar_squared(x, y)
-    ranges = _ranges_of(planar_squared, z)
-    rows, cols = _pixel_coordinates(x, y, z, planar_squared, ranges, valid, params)
-    # Outputs allocated by numpy, which asks for huge pages on large arrays: fewer page faults than numba's
-    # allocator (a third faster on a cold cache).
-    pixel_point = np.full((params.height, params.width), EMPTY_POINT, np.int32)
-    kept = np.zeros(n, np.bool_)
     image = np.zeros((len(CHANNELS), params.height, params.width), np.float32)
-    bad = _project_into(rows, cols, ranges, rows >= 0, np.ascontiguousarray(points, dtype=np.float32),
-                        pixel_point, kept, image)
-    if bad >= 0:  # cannot happen: every point with a pixel has a finite range and lies inside the image
-        raise AssertionError(f"point {bad} was binned outside the image or with a range of {ranges[bad]}")
+    rows, cols, ranges, pixel_point, kept = _fused_front(points, valid, params, image[0])
+    _finish_pixels(np.ascontiguousarray(points, dtype=np.float32), pixel_point, image, kept)
     return Projection(rows=rows, cols=cols, ranges=ranges, pixel_point=pixel_point, kept=kept, image=image)
 
 
@@ -382,9 +464,5 @@ def project_pixels(points: np.ndarray, valid: np.ndarray | None, params: Project
     points = _xyz_array(points)
     n = points.shape[0]
     valid = np.ones(n, np.bool_) if valid is None else _point_array("valid", valid, n, np.bool_)
-    x, y, z = _coordinates(points)
-    planar_squared = _planar_squared(x, y)
-    ranges = _ranges_of(planar_squared, z)
-    rows, cols = _pixel_coordinates(x, y, z, planar_squared, ranges, valid, params)
-    pixel_point, kept = closest_point_image(rows, cols, ranges, rows >= 0, params.height, params.width)
+    rows, cols, ranges, pixel_point, kept = _fused_front(points, valid, params, None)
     return PixelProjection(rows=rows, cols=cols, ranges=ranges, pixel_point=pixel_point, kept=kept)
