@@ -321,7 +321,8 @@ def test_triplet_sample_is_what_the_infer_stage_feeds_a_backend(mini_root: Path,
     from stages.common import PipelineResources
 
     name = "scene-0103"
-    settings = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=(name,))
+    settings = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=(name,),
+                           overrides=("infer.backend=oracle",))
     result = execute(tmp_path, settings, only_stage=None, show_progress=False, from_stage=None)
     assert result.ok
     resources = PipelineResources(str(mini_root), "v1.0-mini")

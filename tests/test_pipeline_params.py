@@ -67,11 +67,18 @@ def test_bad_overrides_are_config_errors_naming_the_parameter(override, message)
 
 def test_nested_tables_and_non_scalar_defaults(tmp_path):
     path = tmp_path / "stages.toml"
-    path.write_text('[model]\nlayers = [1, 2]\n[model.head]\nwidth = 8\nname = "x = y"\n')
+    path.write_text('[model]\nlayers = [1, 2]\nscales = [0.5]\nnames = ["a"]\n'
+                    '[model.head]\nwidth = 8\nname = "x = y"\n')
     params = apply_overrides(load_stage_defaults(path), ["model.head.width=16", "model.head.name=a=b.c"])
     assert params["model"]["head"] == {"width": 16, "name": "a=b.c"}
+    # Lists of numbers take a list, bracketed or not, in the type of the default's elements.
+    params = apply_overrides(load_stage_defaults(path), ["model.layers=[1, 2, 5]", "model.scales=1,2"])
+    assert params["model"]["layers"] == [1, 2, 5] and params["model"]["scales"] == [1.0, 2.0]
+    assert apply_overrides(load_stage_defaults(path), ["model.layers=[]"])["model"]["layers"] == []
+    with pytest.raises(ConfigError, match=r"model\.layers='\[1, 2\.5\]': expected a list of ints"):
+        apply_overrides(load_stage_defaults(path), ["model.layers=[1, 2.5]"])
     with pytest.raises(ConfigError, match="a list parameter cannot be set from the command line"):
-        apply_overrides(load_stage_defaults(path), ["model.layers=3"])
+        apply_overrides(load_stage_defaults(path), ["model.names=b"])
     with pytest.raises(ConfigError, match=r"'model\.head\.width' is a value, not a table"):
         apply_overrides(load_stage_defaults(path), ["model.head.width.x=3"])
 
