@@ -1,0 +1,67 @@
+"""Record what the shipped model scores on the test suite's fixture dataset, for tests/test_shipped_model.py.
+
+The fixture is the synthetic v1.0-mini dataset of tests/conftest.py (seed 0, 5 keyframes per scene,
+normal traffic); the shipped model never saw seed 0. The pipeline runs with the model backend on
+mini_val, the evaluator scores it (task tracking), and the headline metrics go to
+lptpipe/assets/efficientlpt-lite.check.json beside the checkpoint, with the checkpoint's sha256.
+
+    python benchmarks/record_shipped_metrics.py [--checkpoint lptpipe/assets/efficientlpt-lite.safetensors]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from conftest import MINI_FIXTURE  # noqa: E402
+
+from lptpipe.data.nuscenes import NuScenesReader  # noqa: E402
+from lptpipe.data.synth import make_dataset  # noqa: E402
+from lptpipe.evaluation.evaluate import evaluate  # noqa: E402
+from lptpipe.inference.model_backend import DEFAULT_CHECKPOINT  # noqa: E402
+from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings  # noqa: E402
+
+KEYS = ("PAT", "PQ", "TQ", "PTQ", "LSTQ", "mIoU")
+
+
+def shipped_check(checkpoint: Path, scratch: Path) -> dict:
+    """Run the fixture's mini_val with `checkpoint` and return the record the test compares with."""
+    data = make_dataset(scratch / "data", **MINI_FIXTURE)
+    reader = NuScenesReader(data, "v1.0-mini")
+    scenes = reader.split_scene_names("mini_val")
+    settings = RunSettings(dataroot=str(data), version="v1.0-mini", scenes=tuple(scenes),
+                           overrides=("infer.backend=model",), checkpoint=str(checkpoint))
+    work = scratch / "work"
+    record_settings(work, settings)
+    result = execute(work, settings, show_progress=False)
+    if not result.ok:
+        raise SystemExit(result.summary())
+    metrics = evaluate(reader, "mini_val", WorkDirPredictions(work, reader, scenes), task="tracking")
+    return {
+        "checkpoint_sha256": hashlib.sha256(checkpoint.read_bytes()).hexdigest(),
+        "dataset": {**MINI_FIXTURE, "split": "mini_val"},
+        "tracking": {key: metrics["tracking"]["all"][key] for key in KEYS},
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="lptpipe-shipped-") as scratch:
+        record = shipped_check(args.checkpoint.resolve(), Path(scratch))
+    out = args.checkpoint.with_suffix(".check.json")
+    out.write_text(json.dumps(record, indent=2) + "\n")
+    print(json.dumps(record, indent=2))
+    print(f"written to {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,46 @@
+"""The shipped default model: it is installed, small, loads on the CPU, and reproduces its recorded metrics."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import pytest
+
+from lptpipe.data.nuscenes import NuScenesReader
+from lptpipe.evaluation.evaluate import evaluate
+from lptpipe.inference.model_backend import DEFAULT_CHECKPOINT, resolve_checkpoint
+from lptpipe.model.checkpoint import load_checkpoint
+from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings
+
+RECORD = DEFAULT_CHECKPOINT.with_suffix(".check.json")
+
+
+def test_the_shipped_checkpoint_is_installed_small_and_loads_on_the_cpu():
+    assert resolve_checkpoint(None) == DEFAULT_CHECKPOINT
+    assert DEFAULT_CHECKPOINT.stat().st_size <= 20 * 1024 * 1024
+    model = load_checkpoint(DEFAULT_CHECKPOINT, device="cpu")
+    assert model.config.name == "efficientlpt-lite"
+    assert not model.training
+    record = json.loads(RECORD.read_text())
+    assert record["checkpoint_sha256"] == hashlib.sha256(DEFAULT_CHECKPOINT.read_bytes()).hexdigest()
+
+
+@pytest.mark.slow
+def test_the_shipped_model_reproduces_its_recorded_metrics(mini_root, tmp_path):
+    from conftest import MINI_FIXTURE
+
+    record = json.loads(RECORD.read_text())
+    assert record["dataset"] == {**MINI_FIXTURE, "split": "mini_val"}
+    reader = NuScenesReader(mini_root, "v1.0-mini")
+    scenes = reader.split_scene_names("mini_val")
+    # No checkpoint given: the run takes the shipped one.
+    settings = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=tuple(scenes),
+                           overrides=("infer.backend=model",))
+    record_settings(tmp_path / "work", settings)
+    result = execute(tmp_path / "work", settings, show_progress=False)
+    assert result.ok, result.summary()
+    metrics = evaluate(reader, "mini_val", WorkDirPredictions(tmp_path / "work", reader, scenes), task="tracking")
+    for key, value in record["tracking"].items():
+        # CPU kernels may round differently on another machine: a few flipped pixels, not a different model.
+        assert metrics["tracking"]["all"][key] == pytest.approx(value, abs=0.01), key
