@@ -161,7 +161,6 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
     return setup, resume
 
 
-
 def _training_identity(training: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in training.items() if k not in NOT_IDENTITY + SCHEDULE_LENGTH}
 
