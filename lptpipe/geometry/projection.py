@@ -229,11 +229,18 @@ def _closest_point_scatter(rows, cols, ranges, valid, height, width):
     holder_range = np.full((height, width), np.inf, ranges.dtype)
     bad = _scatter_closest(rows, cols, ranges, valid, pixel_point, holder_range)
     kept = np.zeros(rows.shape[0], np.bool_)
+    _mark_kept(pixel_point, kept)
+    return pixel_point, kept, bad
+
+
+@njit(cache=True)
+def _mark_kept(pixel_point, kept):
+    """kept[p] = True for every point p a pixel holds."""
+    height, width = pixel_point.shape
     for r in range(height):
         for c in range(width):
             if pixel_point[r, c] >= 0:
                 kept[pixel_point[r, c]] = True
-    return pixel_point, kept, bad
 
 
 def closest_point_image(
@@ -269,10 +276,10 @@ def pixel_mask(pixel_point: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _finish_pixels(points, pixel_point, image, kept):
+def _finish_pixels(points, pixel_point, image):
     """The pass over the pixels after the scatter, with channel 0 (range) of filled pixels already written:
-    marks each holder kept, writes its intensity and xyz, and gives empty pixels range -1 (the other
-    channels of an empty pixel stay 0)."""
+    writes each holder's intensity and xyz, and gives empty pixels range -1 (the other channels of an
+    empty pixel stay 0)."""
     height, width = pixel_point.shape
     for r in range(height):
         for c in range(width):
@@ -280,7 +287,6 @@ def _finish_pixels(points, pixel_point, image, kept):
             if p < 0:
                 image[0, r, c] = -1.0
             else:
-                kept[p] = True
                 image[1, r, c] = points[p, 3]
                 image[2, r, c] = points[p, 0]
                 image[3, r, c] = points[p, 1]
@@ -295,7 +301,7 @@ def _gather_channels(points, ranges, pixel_point):
         for c in range(width):
             if pixel_point[r, c] >= 0:
                 image[0, r, c] = ranges[pixel_point[r, c]]
-    _finish_pixels(points, pixel_point, image, np.zeros(points.shape[0], np.bool_))
+    _finish_pixels(points, pixel_point, image)
     return image
 
 
@@ -373,10 +379,7 @@ def _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, 
     for i in range(rows.shape[0]):
         if rows[i] >= 0:
             _keep_if_closer(i, rows[i], cols[i], ranges, pixel_point, holder_range)
-    for r in range(height):
-        for c in range(width):
-            if pixel_point[r, c] >= 0:
-                kept[pixel_point[r, c]] = True
+    _mark_kept(pixel_point, kept)
 
 
 def _fused_front(
@@ -441,9 +444,10 @@ def project_points(points: np.ndarray, valid: np.ndarray | None, params: Project
         raise ValueError(f"expected points of shape (N, 4) or wider [x, y, z, intensity, ...], got {points.shape}")
     n = points.shape[0]
     valid = np.ones(n, np.bool_) if valid is None else _point_array("valid", valid, n, np.bool_)
+    cloud = np.ascontiguousarray(points, dtype=np.float32)  # once, for both passes
     image = np.zeros((len(CHANNELS), params.height, params.width), np.float32)
-    rows, cols, ranges, pixel_point, kept = _fused_front(points, valid, params, image[0])
-    _finish_pixels(np.ascontiguousarray(points, dtype=np.float32), pixel_point, image, kept)
+    rows, cols, ranges, pixel_point, kept = _fused_front(cloud, valid, params, image[0])
+    _finish_pixels(cloud, pixel_point, image)
     return Projection(rows=rows, cols=cols, ranges=ranges, pixel_point=pixel_point, kept=kept, image=image)
 
 
