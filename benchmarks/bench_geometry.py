@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import tempfile
 import time
@@ -32,21 +31,11 @@ import numba
 import numpy as np
 import reference_geometry as ref
 import torch
+from machine import cpu_name
 
 from lptpipe.geometry.knn import knn_vote
 from lptpipe.geometry.projection import ProjectionParams, project_pixels, project_points
 from lptpipe.manifests import load_manifest
-
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _time_pair(ours: Callable[[], object], theirs: Callable[[], object], check: Callable[[object, object], None],
@@ -115,7 +104,7 @@ def main() -> None:
     sources = [("procedural street", procedural_points, np.ones(procedural_points.shape[0], bool), procedural_labels)]
     sources.append(_synthetic_input(args.seed))
 
-    print(f"machine: {_cpu_name()}, {os.cpu_count()} cores; numpy {np.__version__}, numba {numba.__version__}, "
+    print(f"machine: {cpu_name()}, {os.cpu_count()} cores; numpy {np.__version__}, numba {numba.__version__}, "
           f"torch {torch.__version__} ({torch.get_num_threads()} threads)")
     print(f"image {params.height} x {params.width}; KNN window {knn_params['window']}, k {knn_params['k']}, "
           f"cutoff {knn_params['cutoff']}, sigma {knn_params['sigma']}; {args.repeats} warm runs each, "

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import subprocess
 import sys
@@ -27,18 +26,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from machine import cpu_name
+
 CHILD_FLAG = "--child"
 
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _samples(dataroot: str, keyframes: tuple[int, ...]):
@@ -183,7 +174,7 @@ def main() -> None:
                 rows.append(_run_child(child))
                 print(json.dumps(rows[-1]), file=sys.stderr)
 
-    machine = torch.cuda.get_device_name() if args.device == "cuda" else _cpu_name()
+    machine = torch.cuda.get_device_name() if args.device == "cuda" else cpu_name()
     print(f"machine: {machine}; torch {torch.__version__}; threads {rows[0]['threads']}")
     print("| config | input | device | precision | params (M) | GFLOPs | forward ms (median / min) | "
           "train step ms, batch 2 (median / min) | peak memory GB | proposals / instances |")

@@ -18,27 +18,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import tempfile
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
+from machine import cpu_name
 
 from lptpipe.data.synth import make_dataset
 from lptpipe.taxonomy import load_taxonomy
-
-
-def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _timed(root: Path, **kwargs) -> tuple[float, float]:
@@ -114,7 +103,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--sweeps", action="store_true", help="also time a 40-keyframe scene with sweeps")
     args = parser.parse_args()
-    print(f"machine: {_cpu()}, {os.cpu_count()} cores, numpy {np.__version__}; one process, one thread")
+    print(f"machine: {cpu_name()}, {os.cpu_count()} cores, numpy {np.__version__}; one process, one thread")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         warm, _ = _timed(tmp / "warmup", scenes=1, keyframes=1, seed=args.seed)
