@@ -27,6 +27,21 @@ from lptpipe.data.nuscenes import NuScenesReader
 MINI_FIXTURE = {"version": "v1.0-mini", "seed": 0, "keyframes": 5, "traffic": "normal"}
 
 
+def cli(*args: object) -> tuple[int, str]:
+    """(exit code, output) of an lptpipe command, with lptpipe's errors handled as lptpipe.cli.main does."""
+    from typer.testing import CliRunner
+
+    from lptpipe.cli import app
+    from lptpipe.errors import LptpipeError
+
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    if isinstance(result.exception, LptpipeError):
+        return 2, result.output + f"error: {result.exception}"
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        raise result.exception
+    return result.exit_code, result.output
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _isolated_cache(tmp_path_factory: pytest.TempPathFactory):
     cache = tmp_path_factory.mktemp("lptpipe-cache")

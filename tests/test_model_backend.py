@@ -11,11 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
+from conftest import cli
 
 import lptpipe.inference.model_backend as model_backend
-from lptpipe.cli import app
-from lptpipe.errors import ConfigError, LptpipeError
+from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.model_backend import (
@@ -156,15 +155,6 @@ def test_infer_gives_valid_native_panoptic_images_deterministically(samples, che
 
 
 # Through the pipeline -------------------------------------------------------------------------------------------------
-
-
-def cli(*args) -> tuple[int, str]:
-    result = CliRunner().invoke(app, [str(a) for a in args])
-    if isinstance(result.exception, LptpipeError):
-        return 2, result.output + f"error: {result.exception}"
-    if result.exception is not None and not isinstance(result.exception, SystemExit):
-        raise result.exception
-    return result.exit_code, result.output
 
 
 def run_model(data: Path, work: Path, checkpoint: Path) -> tuple[int, str]:

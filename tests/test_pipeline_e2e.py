@@ -12,27 +12,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from conftest import cli
 
-from lptpipe.cli import app
 from lptpipe.data.nuscenes import NuScenesReader
-from lptpipe.errors import LptpipeError
 from lptpipe.pipeline.manifest import SceneManifest
 from lptpipe.submission.labels import label_value_problems
 from lptpipe.workdir import iter_scene_labels
 
 VAL = ("scene-0103", "scene-0916")
 STAGES = ("accumulate", "project", "infer", "backproject", "segregate", "stitch")
-
-
-def cli(*args: str) -> tuple[int, str]:
-    """(exit code, output) of a command, with lptpipe's errors handled as lptpipe.cli.main does."""
-    result = CliRunner().invoke(app, [str(a) for a in args])
-    if isinstance(result.exception, LptpipeError):
-        return 2, result.output + f"error: {result.exception}"
-    if result.exception is not None and not isinstance(result.exception, SystemExit):
-        raise result.exception
-    return result.exit_code, result.output
 
 
 def val_args(data: Path, work: Path) -> list[str]:
