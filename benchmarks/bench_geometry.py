@@ -1,15 +1,18 @@
 """Milliseconds per triplet of lptpipe's projection and KNN back-projection against the plain references.
 
-    /work/venv/bin/python benchmarks/bench_geometry.py [--repeats 25] [--seed 0] [--height 32] [--k 5]
+    /work/venv/bin/python benchmarks/bench_geometry.py [--repeats 25] [--seed 0] [--height 32] [--k 5] [--block 5]
 
 The inputs are accumulated triplets at the stage defaults of manifests/stages.toml (--height and --k
 override two of them): three procedural HDL-32E scans of a street (about 34k points each, 100k in all),
 and keyframes 0-2 of a synthetic v1.0-mini scene (lptpipe.data.synth, made in a temporary folder,
 merged by lptpipe.geometry.accumulate).
-Compile time is excluded (one warm-up call each); ours and the reference alternate run by run, every
-pair of outputs is checked to be identical, and the table gives the median and the fastest of the warm
-runs in CPU time of this process (time.process_time: user and system, page faults included), which
-other processes on a shared machine disturb far less than wall time. Both sides run on one thread by
+Compile time is excluded (one warm-up call each); ours and the reference alternate run by run (and, for
+the projection, a second time in blocks of --block runs: a run that follows the other side's pays for
+the memory that side freed, which glibc hands back to the kernel, as page faults, and for the caches it
+evicted; in a stage, triplet follows triplet); every output is checked to be identical to the other
+side's, and the table gives the median and the fastest of the warm runs in CPU time of this process
+(time.process_time: user and system, page faults included), which other processes on a shared machine
+disturb far less than wall time. Both sides run on one thread by
 default (lptpipe's kernels are serial; --torch-threads changes the reference's, whose CPU time then
 adds up over its threads).
 KNN is timed on two label images: the ground truth of each pixel's point, whose uniform segments let
@@ -38,25 +41,40 @@ from lptpipe.geometry.projection import ProjectionParams, project_pixels, projec
 from lptpipe.manifests import load_manifest
 
 
+def _timed(f: Callable[[], object]) -> tuple[object, float]:
+    t0 = time.process_time_ns()
+    out = f()
+    return out, (time.process_time_ns() - t0) / 1e6
+
+
 def _time_pair(ours: Callable[[], object], theirs: Callable[[], object], check: Callable[[object, object], None],
-               repeats: int) -> tuple[list[float], list[float]]:
-    """CPU milliseconds of `repeats` warm runs of each, alternating; every pair of outputs is checked."""
-    check(ours(), theirs())  # warm-up: numba compilation, caches
+               repeats: int, block: int = 1) -> tuple[list[float], list[float]]:
+    """CPU milliseconds of `repeats` warm runs of each, in alternating blocks of `block` runs (1: each run
+    follows one of the other side, whose freed memory and cache traffic it inherits; more: most runs
+    follow one of their own, as in a stage that projects triplet after triplet). Every run's output is
+    checked against the other side's warm-up output (both are deterministic) and then dropped, so that no
+    run holds memory a later one would have reused."""
+    our_first, their_first = ours(), theirs()  # warm-up: numba compilation, caches
+    check(our_first, their_first)
     ours_ms, theirs_ms = [], []
-    for _ in range(repeats):
-        t0 = time.process_time_ns()
-        got = ours()
-        t1 = time.process_time_ns()
-        expected = theirs()
-        t2 = time.process_time_ns()
-        check(got, expected)
-        ours_ms.append((t1 - t0) / 1e6)
-        theirs_ms.append((t2 - t1) / 1e6)
+    while len(ours_ms) < repeats:
+        runs = min(block, repeats - len(ours_ms))
+        for _ in range(runs):
+            out, ms = _timed(ours)
+            check(out, their_first)
+            ours_ms.append(ms)
+        for _ in range(runs):
+            out, ms = _timed(theirs)
+            check(our_first, out)
+            theirs_ms.append(ms)
+        del out
     return ours_ms, theirs_ms
 
 
 def _check_projection(ours, theirs) -> None:
     for name, value in theirs.items():
+        if not hasattr(ours, name) and name == "pixel_point":
+            continue  # the stage's path does not return the table: its kept flags are checked instead
         got = getattr(ours, name)
         if got.dtype != value.dtype or not np.array_equal(got, value):
             raise AssertionError(f"projection output {name} differs from the reference")
@@ -87,6 +105,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the clouds (default 0)")
     parser.add_argument("--height", type=int, default=None, help="image rows instead of the [project] default")
     parser.add_argument("--k", type=int, default=None, help="KNN k instead of the [backproject] default")
+    parser.add_argument("--block", type=int, default=5,
+                        help="runs per block in the projection's second timing (default 5; see _time_pair)")
     parser.add_argument("--torch-threads", type=int, default=1,
                         help="threads of the torch reference (default 1, like lptpipe's serial numba kernels)")
     args = parser.parse_args()
@@ -109,7 +129,7 @@ def main() -> None:
     print(f"image {params.height} x {params.width}; KNN window {knn_params['window']}, k {knn_params['k']}, "
           f"cutoff {knn_params['cutoff']}, sigma {knn_params['sigma']}; {args.repeats} warm runs each, "
           "CPU time; all outputs identical")
-    header = f"{'input':<26} {'step':<22} {'ours ms':>16} {'reference ms':>18} {'ratio':>7} {'(min)':>7}"
+    header = f"{'input':<26} {'step':<28} {'ours ms':>16} {'reference ms':>18} {'ratio':>7} {'(min)':>7}"
     print(header)
     print("-" * len(header))
     for source, points, valid, labels in sources:
@@ -122,24 +142,22 @@ def main() -> None:
         print(f"{source}: {points.shape[0]} points, {int(valid.sum())} valid, {int(projection.mask.sum())} pixels "
               f"filled, {int(labels.max()) + 1} panoptic ids")
         rows = []
-        ours_ms, theirs_ms = _time_pair(
-            lambda points=points, valid=valid: project_points(points, valid, params),
-            lambda points=points, valid=valid: ref.reference_project(
-                points, valid, params.height, params.width, params.fov_up_deg, params.fov_down_deg
-            ),
-            _check_projection,
-            args.repeats,
+        steps = (
+            ("projection + image", project_points, ref.reference_project),
+            ("projection (stage)", project_pixels, ref.reference_project_pixels),
         )
-        rows.append(("projection + image", ours_ms, theirs_ms))
-        ours_ms, theirs_ms = _time_pair(
-            lambda points=points, valid=valid: project_pixels(points, valid, params),
-            lambda points=points, valid=valid: ref.reference_project_pixels(
-                points, valid, params.height, params.width, params.fov_up_deg, params.fov_down_deg
-            ),
-            _check_projection,
-            args.repeats,
-        )
-        rows.append(("projection (stage)", ours_ms, theirs_ms))
+        for block, mode in ((1, "alt."), (args.block, f"x{args.block}")):
+            for name, ours, theirs in steps:
+                ours_ms, theirs_ms = _time_pair(
+                    lambda points=points, valid=valid, ours=ours: ours(points, valid, params),
+                    lambda points=points, valid=valid, theirs=theirs: theirs(
+                        points, valid, params.height, params.width, params.fov_up_deg, params.fov_down_deg
+                    ),
+                    _check_projection,
+                    args.repeats,
+                    block,
+                )
+                rows.append((f"{name}, {mode}", ours_ms, theirs_ms))
         for name, label_img in (("KNN, true labels", pixel_labels), ("KNN, 30% relabelled", noisy_labels)):
             inputs = (projection.image[0], label_img, projection.rows, projection.cols, projection.ranges)
             ours_ms, theirs_ms = _time_pair(
@@ -151,11 +169,12 @@ def main() -> None:
             rows.append((name, ours_ms, theirs_ms))
         for name, ours_ms, theirs_ms in rows:
             ours_median, theirs_median = statistics.median(ours_ms), statistics.median(theirs_ms)
-            print(f"{source:<26} {name:<22} {ours_median:>7.2f} (min {min(ours_ms):5.2f}) {theirs_median:>8.2f} "
+            print(f"{source:<26} {name:<28} {ours_median:>7.2f} (min {min(ours_ms):5.2f}) {theirs_median:>8.2f} "
                   f"(min {min(theirs_ms):6.2f}) {theirs_median / ours_median:>6.1f}x "
                   f"{min(theirs_ms) / min(ours_ms):>6.1f}x")
     print("(median of the warm runs, fastest in brackets; ratio = reference median / ours median, and the same\n"
-          " for the fastest runs, the least disturbed by other processes)")
+          " for the fastest runs, the least disturbed by other processes; alt.: ours and the reference alternate\n"
+          f" run by run, x{args.block}: in blocks of {args.block} runs, most runs following one of their own)")
 
 
 if __name__ == "__main__":

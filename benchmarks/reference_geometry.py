@@ -39,6 +39,14 @@ def reference_project_pixels(
     points: np.ndarray, valid: np.ndarray | None, height: int, width: int, fov_up_deg: float, fov_down_deg: float
 ) -> dict[str, np.ndarray]:
     """reference_project's per-point outputs (the project stage's): rows, cols, ranges, pixel_point, kept."""
+    return _project_sorted(points, valid, height, width, fov_up_deg, fov_down_deg)[0]
+
+
+def _project_sorted(
+    points: np.ndarray, valid: np.ndarray | None, height: int, width: int, fov_up_deg: float, fov_down_deg: float
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The per-point outputs and the write order (usable points by decreasing range), which RangeNet++
+    sorts once and uses for every channel."""
     n = points.shape[0]
     usable = np.ones(n, bool) if valid is None else valid.astype(bool).copy()
     scan_x = points[:, 0].astype(np.float32)
@@ -62,18 +70,15 @@ def reference_project_pixels(
     proj_idx[proj_y[order], proj_x[order]] = order
     kept = np.zeros(n, dtype=bool)
     kept[proj_idx[proj_idx >= 0]] = True
-    return {"rows": proj_y, "cols": proj_x, "ranges": depth, "pixel_point": proj_idx, "kept": kept}
+    return {"rows": proj_y, "cols": proj_x, "ranges": depth, "pixel_point": proj_idx, "kept": kept}, order
 
 
 def reference_project(
     points: np.ndarray, valid: np.ndarray | None, height: int, width: int, fov_up_deg: float, fov_down_deg: float
 ) -> dict[str, np.ndarray]:
     """rows, cols, ranges, pixel_point, kept and the (5, H, W) [range, intensity, x, y, z] image."""
-    out = reference_project_pixels(points, valid, height, width, fov_up_deg, fov_down_deg)
+    out, order = _project_sorted(points, valid, height, width, fov_up_deg, fov_down_deg)
     # RangeNet++ writes every channel in order of decreasing range, so the closest point of a pixel wins.
-    usable = out["rows"] >= 0
-    indices = np.flatnonzero(usable)
-    order = indices[np.argsort(out["ranges"][indices], kind="stable")[::-1]]
     rows, cols = out["rows"][order], out["cols"][order]
     image = np.zeros((5, height, width), dtype=np.float32)
     image[0] = -1.0

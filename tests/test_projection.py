@@ -337,6 +337,29 @@ def test_project_pixels_is_project_points_without_the_image():
     params = ProjectionParams(128, 2048, 11.1683, -31.5017)
     full = project_points(points, valid, params)
     pixels = project_pixels(points, valid, params)
-    for name in ("rows", "cols", "ranges", "pixel_point", "kept"):
+    for name in ("rows", "cols", "ranges", "kept"):
         np.testing.assert_array_equal(getattr(pixels, name), getattr(full, name), err_msg=name)
     assert pixels.kept.sum() == (full.pixel_point >= 0).sum()
+    # The stage stores these columns and infer rebuilds the pixel table from them.
+    from stages.project import pixel_point_image
+
+    rebuilt = pixel_point_image(pixels.rows, pixels.cols, pixels.kept, params.height, params.width)
+    np.testing.assert_array_equal(rebuilt, full.pixel_point)
+    # A second call reuses the scratch tables: it must not see the first call's holders.
+    reversed_points, reversed_valid = points[::-1].copy(), valid[::-1].copy()
+    again = project_pixels(reversed_points, reversed_valid, params)
+    np.testing.assert_array_equal(again.kept, project_points(reversed_points, reversed_valid, params).kept)
+
+
+def test_page_offset_arrays_start_at_distinct_offsets_within_a_page():
+    from lptpipe.geometry.projection import _page_offset_array
+
+    offsets = set()
+    for slot in range(13):
+        array = _page_offset_array(1000, np.int32, slot)
+        assert array.shape == (1000,) and array.dtype == np.int32 and array.flags.c_contiguous
+        array[:] = np.arange(1000)  # the whole view is writable memory of its own
+        assert array.sum() == 999 * 1000 // 2
+        offsets.add(array.ctypes.data % 4096)
+    assert len(offsets) == 13
+    assert min(abs(offset - 16) for offset in offsets) > 100  # away from where large numpy arrays start

@@ -132,17 +132,23 @@ def point_angles(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True)
-def _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols):
+def _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixels):
+    """rows, cols and the column-major pixel index col * height + row (the scatter's tables' layout, see
+    _scatter_pixels) of every point, -1 for an invalid one."""
     for i in range(pitch.shape[0]):
         # A finite range means finite coordinates whose squares do not overflow float32.
         if not (valid[i] and np.isfinite(ranges[i])):
             rows[i] = -1
             cols[i] = -1
+            pixels[i] = -1
             continue
         v = math.floor((fov_up - np.float64(pitch[i])) / fov * height)
         u = math.floor(0.5 * (np.float64(azimuth[i]) / math.pi + 1.0) * width)
-        rows[i] = min(max(v, 0), height - 1)
-        cols[i] = min(max(u, 0), width - 1)
+        r = min(max(v, 0), height - 1)
+        c = min(max(u, 0), width - 1)
+        rows[i] = r
+        cols[i] = c
+        pixels[i] = c * height + r
 
 
 @njit(cache=True)
@@ -150,7 +156,7 @@ def _bin_angles(valid, ranges, pitch, azimuth, height, width, fov_up, fov):
     n = pitch.shape[0]
     rows = np.empty(n, np.int32)
     cols = np.empty(n, np.int32)
-    _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols)
+    _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, np.empty(n, np.int32))
     return rows, cols
 
 
@@ -196,51 +202,67 @@ def pixel_coordinates(
 # Per-pixel scatter and the image
 
 
-@njit(cache=True, inline="always")
-def _keep_if_closer(i, r, c, ranges, pixel_point, holder_range):
-    # Branch-free: whether a later point is closer is unpredictable, selects are cheaper than jumps.
-    # The holder's range is kept per pixel: twice as fast as looking it up through pixel_point.
-    held = holder_range[r, c]
-    closer = ranges[i] < held
-    holder_range[r, c] = ranges[i] if closer else held
-    pixel_point[r, c] = i if closer else pixel_point[r, c]
+@njit(cache=True)
+def _scatter_pixels(pixels, ranges, pixel_point, holder_range, kept):
+    """Writes each point with a pixel (flat index, -1 for none) into it if it is strictly closer than the
+    pixel's holder so far (flat tables: pixel_point all -1, holder_range all +inf; kept all False): points
+    go in index order, so an exact tie keeps the lower index.
+
+    Why it is written this way (each measured on a 100k-point triplet):
+    - column-major tables (pixel = col * height + row): a scan comes in firing order, the beams of a
+      firing down one column, so consecutive points fall in one column's few cache lines and the table
+      is swept once per scan; row-major, a firing spreads over 32 rows' lines: 3x slower on a triplet of
+      the synthetic world (whose merged scans, seen from the keyframe's pose, jump the most);
+    - flat tables indexed by one precomputed pixel index: a third faster than by (row, col);
+    - the holder's range kept per pixel: twice as fast as looking it up through pixel_point;
+    - kept follows the holders as they change, which spares a pass over the whole image afterwards (that
+      pass, right after the scatter had dirtied both tables, cost as much as the scatter);
+    - a branch rather than selects: most points land in a pixel of their own, so it is mostly predicted;
+    - the body written out in the loop: moved into an inlined helper it ran 4x slower (numba then keeps
+      reference counting of the arrays inside the loop)."""
+    for i in range(pixels.shape[0]):
+        p = pixels[i]
+        if p >= 0 and ranges[i] < holder_range[p]:
+            holder_range[p] = ranges[i]
+            holder = pixel_point[p]
+            if holder >= 0:
+                kept[holder] = False
+            pixel_point[p] = i
+            kept[i] = True
 
 
 @njit(cache=True)
-def _scatter_closest(rows, cols, ranges, valid, pixel_point, holder_range):
-    """Writes each valid point into its pixel if it is strictly closer than the pixel's holder so far
-    (holder_range starts at +inf): points go in index order, so an exact tie keeps the lower index.
-    Returns the first valid point outside the image or with a range that is not finite, else -1."""
-    height, width = pixel_point.shape
-    for i in range(rows.shape[0]):
+def _closest_point_scatter(rows, cols, ranges, valid, height, width):
+    """(pixel_point (H, W), kept, bad): bad is the first valid point outside the image or with a range that
+    is not finite (nothing is scattered then), else -1."""
+    n = rows.shape[0]
+    pixels = np.empty(n, np.int32)
+    for i in range(n):
+        pixels[i] = -1
         if not valid[i]:
             continue
         r = rows[i]
         c = cols[i]
         if r < 0 or r >= height or c < 0 or c >= width or not np.isfinite(ranges[i]):
-            return i
-        _keep_if_closer(i, r, c, ranges, pixel_point, holder_range)
-    return -1
+            return np.full((height, width), -1, np.int32), np.zeros(n, np.bool_), i
+        pixels[i] = c * height + r
+    pixel_point = np.full(height * width, -1, np.int32)
+    holder_range = np.full(height * width, np.inf, ranges.dtype)
+    kept = np.zeros(n, np.bool_)
+    _scatter_pixels(pixels, ranges, pixel_point, holder_range, kept)
+    out = np.empty((height, width), np.int32)
+    _row_major_into(pixel_point, out)
+    return out, kept, -1
 
 
 @njit(cache=True)
-def _closest_point_scatter(rows, cols, ranges, valid, height, width):
-    pixel_point = np.full((height, width), -1, np.int32)
-    holder_range = np.full((height, width), np.inf, ranges.dtype)
-    bad = _scatter_closest(rows, cols, ranges, valid, pixel_point, holder_range)
-    kept = np.zeros(rows.shape[0], np.bool_)
-    _mark_kept(pixel_point, kept)
-    return pixel_point, kept, bad
-
-
-@njit(cache=True)
-def _mark_kept(pixel_point, kept):
-    """kept[p] = True for every point p a pixel holds."""
-    height, width = pixel_point.shape
+def _row_major_into(column_major, out):
+    """out (H, W) from a flat column-major (W * H,) table, row by row: the writes stream, and the reads of
+    consecutive rows come from the same W cache lines."""
+    height, width = out.shape
     for r in range(height):
         for c in range(width):
-            if pixel_point[r, c] >= 0:
-                kept[pixel_point[r, c]] = True
+            out[r, c] = column_major[c * height + r]
 
 
 def closest_point_image(
@@ -275,11 +297,14 @@ def pixel_mask(pixel_point: np.ndarray) -> np.ndarray:
     return np.asarray(pixel_point) >= 0
 
 
+# Both image kernels write into np.zeros and only where there is something to write: the kernel hands
+# over zeroed pages without reading them, where writing all five channels of an np.empty image made
+# the CPU read 5 MB it was about to overwrite (2.5x slower).
+
+
 @njit(cache=True)
-def _finish_pixels(points, pixel_point, image):
-    """The pass over the pixels after the scatter, with channel 0 (range) of filled pixels already written:
-    writes each holder's intensity and xyz, and gives empty pixels range -1 (the other channels of an
-    empty pixel stay 0)."""
+def _gather_channels_into(points, ranges, pixel_point, image):
+    """image (5, H, W) of zeros: each pixel's point's range, intensity and xyz; empty pixels range -1."""
     height, width = pixel_point.shape
     for r in range(height):
         for c in range(width):
@@ -287,6 +312,7 @@ def _finish_pixels(points, pixel_point, image):
             if p < 0:
                 image[0, r, c] = -1.0
             else:
+                image[0, r, c] = ranges[p]
                 image[1, r, c] = points[p, 3]
                 image[2, r, c] = points[p, 0]
                 image[3, r, c] = points[p, 1]
@@ -294,15 +320,22 @@ def _finish_pixels(points, pixel_point, image):
 
 
 @njit(cache=True)
-def _gather_channels(points, ranges, pixel_point):
+def _image_from_columns(points, ranges, by_column, pixel_point, image):
+    """_row_major_into and _gather_channels_into in one pass over the pixels: pixel_point (H, W) from the
+    scatter's column-major table, and image (5, H, W) of zeros."""
     height, width = pixel_point.shape
-    image = np.zeros((5, height, width), np.float32)
     for r in range(height):
         for c in range(width):
-            if pixel_point[r, c] >= 0:
-                image[0, r, c] = ranges[pixel_point[r, c]]
-    _finish_pixels(points, pixel_point, image)
-    return image
+            p = by_column[c * height + r]
+            pixel_point[r, c] = p
+            if p < 0:
+                image[0, r, c] = -1.0
+            else:
+                image[0, r, c] = ranges[p]
+                image[1, r, c] = points[p, 3]
+                image[2, r, c] = points[p, 0]
+                image[3, r, c] = points[p, 1]
+                image[4, r, c] = points[p, 2]
 
 
 def range_image(points: np.ndarray, pixel_point: np.ndarray, ranges: np.ndarray | None = None) -> np.ndarray:
@@ -322,7 +355,9 @@ def range_image(points: np.ndarray, pixel_point: np.ndarray, ranges: np.ndarray 
     if pixel_point.max(initial=-1) >= n:
         raise ValueError(f"pixel_point refers to point {pixel_point.max()} but there are {n} points")
     ranges = point_ranges(points) if ranges is None else _point_array("ranges", ranges, n, np.float32)
-    return _gather_channels(np.ascontiguousarray(points, dtype=np.float32), ranges, pixel_point)
+    image = np.zeros((len(CHANNELS), *pixel_point.shape), np.float32)
+    _gather_channels_into(np.ascontiguousarray(points, dtype=np.float32), ranges, pixel_point, image)
+    return image
 
 
 # ------------------------------------------------------------------------------------------------
@@ -334,19 +369,40 @@ def range_image(points: np.ndarray, pixel_point: np.ndarray, ranges: np.ndarray 
 # the same values in the same float32 / float64 expressions, in two numba passes around numpy's arctan2
 # (numpy's is kept: its SIMD arctan2 differs from libm's in the last bit for ~40 % of inputs on AVX-512
 # machines, which would move points across bin edges), with the intermediates in per-thread scratch
-# buffers that are reused from call to call.
+# buffers that are reused from call to call, each output and buffer at its own offset within a page.
+
+
+_PAGE = 4096
+_STAGGER = 320  # bytes between the page offsets of the arrays that one loop reads and writes together
+
+
+def _page_offset_array(n: int, dtype: type, slot: int) -> np.ndarray:
+    """An (n,) array that starts 128 + 320 * slot bytes (mod 4 KiB) into a page.
+
+    Large allocations all start at the same offset in a page (glibc maps them fresh), so the i-th
+    elements of x, y, z, rho, ranges, rows, ... share their low 12 address bits, and the CPU takes
+    each load that follows a store to another of them for a possible dependency (4K aliasing): with
+    every array at the same offset the fused front ran 1.5x slower (1.55 against 1.0 ms per triplet).
+    Slots 0 to 12 lie at distinct offsets, none within 100 bytes of numpy's usual 16."""
+    itemsize = np.dtype(dtype).itemsize
+    raw = np.empty(max(n, 1) * itemsize + _PAGE, np.uint8)
+    start = (128 + _STAGGER * slot - raw.ctypes.data) % _PAGE
+    return raw[start : start + n * itemsize].view(dtype)
 
 
 class _Scratch(threading.local):
-    """Per-thread buffers that only grow; a view of the first n elements is handed out."""
+    """Per-thread buffers that only grow, each at its own page offset; a view of the first n elements is
+    handed out."""
 
     def __init__(self) -> None:
         self.buffers: dict[str, np.ndarray] = {}
+        self.slots: dict[str, int] = {}
 
     def take(self, name: str, n: int, dtype: type) -> np.ndarray:
         buffer = self.buffers.get(name)
         if buffer is None or buffer.shape[0] < n or buffer.dtype != dtype:
-            buffer = np.empty(max(n, 1), dtype)
+            slot = self.slots.setdefault(name, len(self.slots))
+            buffer = _page_offset_array(max(n, 1), dtype, slot)
             self.buffers[name] = buffer
         return buffer[:n]
 
@@ -356,61 +412,58 @@ _scratch = _Scratch()
 
 @njit(cache=True)
 def _split_and_range(points, x, y, z, rho, ranges):
-    """x, y, z, sqrt(x^2 + y^2) and the range of every point, in float32 as _ranges_of / _angles_of."""
+    """x, y, z, sqrt(x^2 + y^2) and the range of every point, in float32 as _ranges_of / _angles_of.
+    Two loops: the row stride of `points` is only known at run time, so a loop that reads it cannot
+    vectorise; the maths over the contiguous columns does (its sqrt 8 at a time), 2.3x faster in all."""
     for i in range(points.shape[0]):
-        xi = points[i, 0]
-        yi = points[i, 1]
-        zi = points[i, 2]
-        planar = xi * xi + yi * yi
-        x[i] = xi
-        y[i] = yi
-        z[i] = zi
+        x[i] = points[i, 0]
+        y[i] = points[i, 1]
+        z[i] = points[i, 2]
+    for i in range(x.shape[0]):
+        planar = x[i] * x[i] + y[i] * y[i]
         rho[i] = np.sqrt(planar)
-        ranges[i] = np.sqrt(planar + zi * zi)
+        ranges[i] = np.sqrt(planar + z[i] * z[i])
 
 
 @njit(cache=True)
-def _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixel_point,
+def _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixels, pixel_point,
                      holder_range, kept):
-    """_bin_angles then _closest_point_scatter (same expressions, same ties) into pixel_point (all -1) and
-    holder_range (all +inf), then the holders marked kept. Separate loops: the binning vectorises alone,
-    and one loop doing both ran at a third of the speed."""
-    _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols)
-    for i in range(rows.shape[0]):
-        if rows[i] >= 0:
-            _keep_if_closer(i, rows[i], cols[i], ranges, pixel_point, holder_range)
-    _mark_kept(pixel_point, kept)
+    """_bin_angles then _scatter_pixels (same expressions, same ties) into the flat pixel_point (all -1) and
+    holder_range (all +inf), and kept (all False). Separate loops: the binning vectorises alone, and one
+    loop doing both ran at a third of the speed."""
+    _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixels)
+    _scatter_pixels(pixels, ranges, pixel_point, holder_range, kept)
 
 
 def _fused_front(
-    points: np.ndarray, valid: np.ndarray, params: ProjectionParams, holder_range: np.ndarray | None
+    points: np.ndarray, valid: np.ndarray, params: ProjectionParams
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(rows, cols, ranges, pixel_point, kept) of an (N, >=3) cloud; holder_range (H, W) float32 to fill
-    with each pixel's range (the image's range channel), or None to use a scratch buffer."""
+    """(rows, cols, ranges, kept, pixel_point_by_column) of an (N, >=3) cloud; the last is the flat
+    column-major table of holders, a per-thread scratch buffer valid until the next call."""
     n = points.shape[0]
     if points.dtype != np.float32:
         points = points.astype(np.float32)
     x, y, z, rho = (_scratch.take(name, n, np.float32) for name in ("x", "y", "z", "rho"))
-    ranges = np.empty(n, np.float32)
+    # The outputs take slots 7-10, after the scratch buffers' (x, y, z, rho, holder, pixel_point, pixels).
+    ranges = _page_offset_array(n, np.float32, 7)
     _split_and_range(points, x, y, z, rho, ranges)
     # In place (rho becomes the pitch, x the azimuth): two buffers fewer to bring through the cache.
     with np.errstate(invalid="ignore", over="ignore"):
         pitch = np.arctan2(z, rho, out=rho)
         azimuth = np.arctan2(x, y, out=x)
     height, width = int(params.height), int(params.width)
-    if holder_range is None:
-        holder_range = _scratch.take("holder", height * width, np.float32).reshape(height, width)
+    holder_range = _scratch.take("holder", height * width, np.float32)
+    pixel_point = _scratch.take("pixel_point", height * width, np.int32)
     holder_range.fill(np.inf)
-    # Outputs allocated by numpy, which asks for huge pages on large arrays: fewer page faults than numba's
-    # allocator (a third faster on a cold cache).
-    rows, cols = np.empty(n, np.int32), np.empty(n, np.int32)
-    pixel_point = np.full((height, width), EMPTY_POINT, np.int32)
-    kept = np.zeros(n, np.bool_)
+    pixel_point.fill(EMPTY_POINT)
+    rows, cols = _page_offset_array(n, np.int32, 8), _page_offset_array(n, np.int32, 9)
+    kept = _page_offset_array(n, np.bool_, 10)
+    kept.fill(False)
     fov_up = math.radians(params.fov_up_deg)
     fov = fov_up - math.radians(params.fov_down_deg)
-    _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixel_point,
-                     holder_range, kept)
-    return rows, cols, ranges, pixel_point, kept
+    _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols,
+                     _scratch.take("pixels", n, np.int32), pixel_point, holder_range, kept)
+    return rows, cols, ranges, kept, pixel_point
 
 
 # ------------------------------------------------------------------------------------------------
@@ -445,28 +498,30 @@ def project_points(points: np.ndarray, valid: np.ndarray | None, params: Project
     n = points.shape[0]
     valid = np.ones(n, np.bool_) if valid is None else _point_array("valid", valid, n, np.bool_)
     cloud = np.ascontiguousarray(points, dtype=np.float32)  # once, for both passes
-    image = np.zeros((len(CHANNELS), params.height, params.width), np.float32)
-    rows, cols, ranges, pixel_point, kept = _fused_front(cloud, valid, params, image[0])
-    _finish_pixels(cloud, pixel_point, image)
+    rows, cols, ranges, kept, by_column = _fused_front(cloud, valid, params)
+    height, width = int(params.height), int(params.width)
+    pixel_point = _page_offset_array(height * width, np.int32, 11).reshape(height, width)
+    image = np.zeros((len(CHANNELS), height, width), np.float32)
+    _image_from_columns(cloud, ranges, by_column, pixel_point, image)
     return Projection(rows=rows, cols=cols, ranges=ranges, pixel_point=pixel_point, kept=kept, image=image)
 
 
 @dataclass(frozen=True, eq=False)
 class PixelProjection:
-    """What the project stage records: each point's pixel and range, and whether its pixel keeps it."""
+    """What the project stage records: each point's pixel and range, and whether its pixel keeps it
+    (the (H, W) table of holders follows from these: stages.project.pixel_point_image)."""
 
     rows: np.ndarray  # (N,) int32, -1 for an invalid point
     cols: np.ndarray  # (N,) int32, -1 for an invalid point
     ranges: np.ndarray  # (N,) float32
-    pixel_point: np.ndarray  # (H, W) int32, -1 where empty
     kept: np.ndarray  # (N,) bool
 
 
 def project_pixels(points: np.ndarray, valid: np.ndarray | None, params: ProjectionParams) -> PixelProjection:
-    """project_points without the 5-channel image: the project stage's work (infer builds the image
-    later from these outputs with range_image, so the stage never pays for an image it does not store)."""
+    """project_points without the 5-channel image and the pixel table: the project stage's work (infer
+    rebuilds both later from these outputs, so the stage never pays for arrays it does not store)."""
     points = _xyz_array(points)
     n = points.shape[0]
     valid = np.ones(n, np.bool_) if valid is None else _point_array("valid", valid, n, np.bool_)
-    rows, cols, ranges, pixel_point, kept = _fused_front(points, valid, params, None)
-    return PixelProjection(rows=rows, cols=cols, ranges=ranges, pixel_point=pixel_point, kept=kept)
+    rows, cols, ranges, kept, _ = _fused_front(points, valid, params)
+    return PixelProjection(rows=rows, cols=cols, ranges=ranges, kept=kept)
