@@ -288,6 +288,50 @@ def test_imagenet_init_through_a_run(tmp_path, mini_root, tiny_config):
     assert any("ImageNet init from" in m for m in messages)
 
 
+def test_init_from_a_trained_checkpoint(tmp_path, mini_root, tiny_config):
+    """A new run started from another run's model: its weights and normalisation, not recomputed ones."""
+    first, _ = resolve(options(tmp_path / "first", mini_root, tiny_config, iters=2))
+    run_training(first, resume=False)
+    donor_path = tmp_path / "first" / "model.safetensors"
+    donor = load_checkpoint(donor_path)
+
+    # A vanishing lr: SGD leaves every parameter where the donor had it (BatchNorm statistics still move).
+    setup, _ = resolve(options(tmp_path / "second", mini_root, tiny_config, iters=1, lr=1e-12, seed=3,
+                               init_from=donor_path))
+    messages: list[str] = []
+    run_training(dataclasses.replace(setup, echo=messages.append), resume=False)
+    assert any(f"initialised from {donor_path}" in m for m in messages)
+    assert not any("normalisation from" in m for m in messages)
+    tuned = load_checkpoint(tmp_path / "second" / "model.safetensors")
+    assert tuned.normalisation == donor.normalisation
+    donor_params = dict(donor.named_parameters())
+    for name, value in tuned.named_parameters():
+        torch.testing.assert_close(value, donor_params[name], rtol=0, atol=1e-6, msg=name)
+    run = read_run(tmp_path / "second")
+    assert run["identity"]["init_from"]["path"] == str(donor_path.resolve())
+    assert len(run["identity"]["init_from"]["sha256"]) == 64 and run["normalisation_sample"] is None
+    # Without --init-from the same run starts from random weights.
+    fresh, _ = resolve(options(tmp_path / "third", mini_root, tiny_config, iters=1, lr=1e-12, seed=3))
+    run_training(fresh, resume=False)
+    fresh_params = dict(load_checkpoint(tmp_path / "third" / "model.safetensors").named_parameters())
+    far = [n for n, v in donor_params.items() if not torch.allclose(v, fresh_params[n], rtol=0, atol=1e-6)]
+    assert len(far) > len(donor_params) // 2
+
+    # Resuming a run started from a checkpoint keeps its identity; --init-from is for new runs only.
+    resumed, resuming = resolve(options(tmp_path / "second", mini_root, tiny_config, iters=1, lr=1e-12, seed=3,
+                                        resume=True))
+    assert resuming and resumed.identity == run["identity"] and resumed.init_from is None
+    with pytest.raises(ConfigError, match="--init-from starts a new run"):
+        resolve(options(tmp_path / "second", mini_root, tiny_config, resume=True, init_from=donor_path))
+    with pytest.raises(ConfigError, match="--init-from checkpoint not found"):
+        resolve(options(tmp_path / "a", mini_root, tiny_config, init_from=tmp_path / "missing.safetensors"))
+    with pytest.raises(ConfigError, match="exclude each other"):
+        resolve(options(tmp_path / "a", mini_root, tiny_config, init_from=donor_path, init_imagenet=donor_path))
+    with pytest.raises(ConfigError, match=r"differs from the run's .*input_height: 32 vs 64"):
+        resolve(options(tmp_path / "a", mini_root, tiny_config, init_from=donor_path,
+                        overrides=(*FAST, "model.input_height=64")))
+
+
 def test_errors_are_clear(tmp_path, mini_root, tiny_config):
     with pytest.raises(DatasetError, match="dataset root not found"):
         resolve(options(tmp_path / "a", tmp_path / "nowhere", tiny_config))
@@ -337,5 +381,5 @@ def test_help_explains_every_option():
     assert result.exit_code == 0
     for option in ("--data", "--version", "--split", "--config", "--out", "--iters", "--batch-size", "--lr",
                    "--device", "--resume", "--seed", "--workers", "--threads", "--checkpoint-every",
-                   "--init-imagenet", "--set", "--quiet"):
+                   "--init-imagenet", "--init-from", "--set", "--quiet"):
         assert option in result.output, option

@@ -104,6 +104,15 @@ def train(
             "classifier and the stem conv are dropped and what did not load is listed.",
         ),
     ] = None,
+    init_from: Annotated[
+        Path | None,
+        typer.Option(
+            "--init-from",
+            help="A trained lptpipe checkpoint (model.safetensors, e.g. the shipped default) to start a new run "
+            "from: every weight and its input normalisation (not recomputed); its network must equal --config's. "
+            "The optimizer starts afresh with the run's schedule.",
+        ),
+    ] = None,
     set_: Annotated[
         list[str] | None,
         typer.Option(
@@ -142,6 +151,7 @@ def train(
         threads=threads,
         checkpoint_every=checkpoint_every,
         init_imagenet=init_imagenet,
+        init_from=init_from,
         overrides=tuple(set_ or ()),
         progress=not quiet,
     )

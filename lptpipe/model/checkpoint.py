@@ -112,7 +112,8 @@ def read_checkpoint_config(path: str | Path) -> tuple[ModelConfig, Normalisation
         raise ConfigError(f"{path}: {e}") from None
 
 
-def _config_differences(a: ModelConfig, b: ModelConfig) -> list[str]:
+def config_differences(a: ModelConfig, b: ModelConfig) -> list[str]:
+    """'field: a vs b' for every field (dotted) where two configs differ."""
     def flat(d: Mapping, prefix: str = "") -> dict[str, object]:
         out = {}
         for key, value in d.items():
@@ -163,7 +164,7 @@ def load_checkpoint(
     config, normalisation = read_checkpoint_config(path)
     if expected_config is not None and config != expected_config:
         raise ConfigError(f"{path}: the checkpoint's config {config.name!r} differs from the expected "
-                          f"{expected_config.name!r}: " + "; ".join(_config_differences(config, expected_config)))
+                          f"{expected_config.name!r}: " + "; ".join(config_differences(config, expected_config)))
     with torch.random.fork_rng(devices=[]):
         model = build_efficientlpt(config, normalisation)
     _check_tensors(path, model)

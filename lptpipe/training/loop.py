@@ -45,6 +45,7 @@ class TrainingSetup:
     workers: int = 0
     threads: int | None = None  # torch CPU threads; None keeps torch's default
     init_imagenet: Path | None = None
+    init_from: Path | None = None  # a trained lptpipe checkpoint: every weight and its input normalisation
     progress: bool = True
     echo: Callable[[str], None] = print
     reschedule: dict[str, Any] | None = None  # a --resume that changes the schedule's length (resolve)
@@ -167,14 +168,20 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
         setup.echo(f"resuming {out} at iteration {start} of {training.iterations} (lr {schedule.lr(start):.6g})")
     else:
         torch.manual_seed(training.seed)
-        normalisation, stats_info = compute_normalisation(setup.dataset, training, setup.progress)
-        setup.echo(
-            f"normalisation from {stats_info['triplets']} triplets ({stats_info['pixels']} pixels): "
-            f"mean {[round(v, 4) for v in normalisation.mean]}, std {[round(v, 4) for v in normalisation.std]}"
-        )
-        torch.manual_seed(training.seed)
-        model = build_efficientlpt(setup.model_config, normalisation)
         imagenet_info = None
+        if setup.init_from is not None:
+            # The weights were learnt on inputs normalised by the checkpoint's statistics: keep them.
+            model = load_checkpoint(setup.init_from, expected_config=setup.model_config).train()
+            normalisation, stats_info = model.normalisation, None
+            setup.echo(f"initialised from {setup.init_from}: every weight and its input normalisation")
+        else:
+            normalisation, stats_info = compute_normalisation(setup.dataset, training, setup.progress)
+            setup.echo(
+                f"normalisation from {stats_info['triplets']} triplets ({stats_info['pixels']} pixels): "
+                f"mean {[round(v, 4) for v in normalisation.mean]}, std {[round(v, 4) for v in normalisation.std]}"
+            )
+            torch.manual_seed(training.seed)
+            model = build_efficientlpt(setup.model_config, normalisation)
         if setup.init_imagenet is not None:
             report = init_backbone_from_imagenet(find_backbone(model), setup.init_imagenet)
             setup.echo(report.summary(setup.init_imagenet))

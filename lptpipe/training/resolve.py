@@ -47,6 +47,7 @@ class TrainOptions:
     threads: int | None = None
     checkpoint_every: int | None = None
     init_imagenet: Path | None = None
+    init_from: Path | None = None
     overrides: tuple[str, ...] = ()
     progress: bool = True
 
@@ -71,7 +72,9 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
     """The run to do and whether it resumes; every user error is raised here, before any training."""
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.geometry.projection import ProjectionParams
+    from lptpipe.model.checkpoint import config_differences, read_checkpoint_config
     from lptpipe.model.config import ModelConfig, load_model_config
+    from lptpipe.training.checkpointing import sha256 as ckpt_sha256
     from lptpipe.training.data import TripletDataset, split_samples
 
     out = Path(options.out)
@@ -91,6 +94,9 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
         training_base = TrainingConfig.from_dict(saved["training"], f"{out / 'run.json'}")
         sections = {"project": dict(ident["project"]), "accumulate": {"num_scans": ident["num_scans"]}}
         init_imagenet = options.init_imagenet if options.init_imagenet is not None else ident["init_imagenet"]
+        if options.init_from is not None:
+            raise ConfigError("--init-from starts a new run from a checkpoint; a --resume continues from its own")
+        init_from = ident.get("init_from")
     else:
         if saved is not None and has_checkpoint:
             raise ConfigError(
@@ -108,6 +114,14 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
         training_base = load_training_config(model_base.name)
         sections = _pipeline_sections()
         init_imagenet = options.init_imagenet
+        init_from = None
+        if options.init_from is not None:
+            if init_imagenet is not None:
+                raise ConfigError("--init-from and --init-imagenet exclude each other: a checkpoint already holds "
+                                  "a trained backbone")
+            if not Path(options.init_from).is_file():
+                raise ConfigError(f"{options.init_from}: --init-from checkpoint not found")
+            init_from = {"path": str(Path(options.init_from).resolve()), "sha256": ckpt_sha256(options.init_from)}
 
     params = apply_overrides(
         {"model": model_base.to_dict(), "training": training_base.to_dict(), **sections}, options.overrides
@@ -120,6 +134,14 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
         raise ConfigError(f"accumulate.num_scans must be a positive integer, got {num_scans!r}")
     if init_imagenet is not None and not resume and not Path(init_imagenet).is_file():
         raise ConfigError(f"{init_imagenet}: --init-imagenet file not found")
+
+    if init_from is not None and not resume:
+        stored, _ = read_checkpoint_config(options.init_from)
+        if stored != model_config:
+            raise ConfigError(
+                f"{options.init_from}: --init-from checkpoint is a {stored.name!r} network that differs from the "
+                f"run's {model_config.name!r}: " + "; ".join(config_differences(stored, model_config))
+            )
 
     resolve_device(options.device)
     reader = NuScenesReader(data, version)
@@ -134,6 +156,8 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
         "num_scans": num_scans,
         "init_imagenet": str(Path(init_imagenet).resolve()) if init_imagenet is not None else None,
     }
+    if init_from is not None:  # only then: runs from before the option keep their identity
+        identity["init_from"] = init_from
     reschedule = None
     if saved is not None:
         saved_identity = {**saved["identity"], "training": _training_identity(saved["identity"]["training"])}
@@ -154,6 +178,7 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
         workers=options.workers,
         threads=options.threads,
         init_imagenet=Path(init_imagenet) if init_imagenet is not None and not resume else None,
+        init_from=Path(options.init_from) if init_from is not None and not resume else None,
         progress=options.progress,
         echo=echo,
         reschedule=reschedule,
