@@ -297,37 +297,21 @@ def pixel_mask(pixel_point: np.ndarray) -> np.ndarray:
     return np.asarray(pixel_point) >= 0
 
 
-# Both image kernels write into np.zeros and only where there is something to write: the kernel hands
-# over zeroed pages without reading them, where writing all five channels of an np.empty image made
-# the CPU read 5 MB it was about to overwrite (2.5x slower).
-
-
 @njit(cache=True)
-def _gather_channels_into(points, ranges, pixel_point, image):
-    """image (5, H, W) of zeros: each pixel's point's range, intensity and xyz; empty pixels range -1."""
-    height, width = pixel_point.shape
+def _gather_into(points, ranges, holders, row_stride, col_stride, image, pixel_point, write_pixel_point):
+    """image (5, H, W) of zeros: each pixel's point's range, intensity and xyz, empty pixels range -1; the
+    pixel at (r, c) holds point holders[r * row_stride + c * col_stride] (a flat table in either layout),
+    also written to pixel_point (H, W) when write_pixel_point.
+
+    Into np.zeros, and only where there is something to write: the kernel hands over zeroed pages
+    without reading them, where writing all five channels of an np.empty image made the CPU read the
+    5 MB it was about to overwrite (2.5x slower)."""
+    height, width = image.shape[1], image.shape[2]
     for r in range(height):
         for c in range(width):
-            p = pixel_point[r, c]
-            if p < 0:
-                image[0, r, c] = -1.0
-            else:
-                image[0, r, c] = ranges[p]
-                image[1, r, c] = points[p, 3]
-                image[2, r, c] = points[p, 0]
-                image[3, r, c] = points[p, 1]
-                image[4, r, c] = points[p, 2]
-
-
-@njit(cache=True)
-def _image_from_columns(points, ranges, by_column, pixel_point, image):
-    """_row_major_into and _gather_channels_into in one pass over the pixels: pixel_point (H, W) from the
-    scatter's column-major table, and image (5, H, W) of zeros."""
-    height, width = pixel_point.shape
-    for r in range(height):
-        for c in range(width):
-            p = by_column[c * height + r]
-            pixel_point[r, c] = p
+            p = holders[r * row_stride + c * col_stride]
+            if write_pixel_point:
+                pixel_point[r, c] = p
             if p < 0:
                 image[0, r, c] = -1.0
             else:
@@ -355,8 +339,11 @@ def range_image(points: np.ndarray, pixel_point: np.ndarray, ranges: np.ndarray 
     if pixel_point.max(initial=-1) >= n:
         raise ValueError(f"pixel_point refers to point {pixel_point.max()} but there are {n} points")
     ranges = point_ranges(points) if ranges is None else _point_array("ranges", ranges, n, np.float32)
-    image = np.zeros((len(CHANNELS), *pixel_point.shape), np.float32)
-    _gather_channels_into(np.ascontiguousarray(points, dtype=np.float32), ranges, pixel_point, image)
+    height, width = pixel_point.shape
+    image = np.zeros((len(CHANNELS), height, width), np.float32)
+    unused = np.empty((1, 1), np.int32)  # the caller's table may be read-only: never handed in for writing
+    _gather_into(np.ascontiguousarray(points, dtype=np.float32), ranges, pixel_point.reshape(-1), width, 1, image,
+                 unused, False)
     return image
 
 
@@ -502,7 +489,7 @@ def project_points(points: np.ndarray, valid: np.ndarray | None, params: Project
     height, width = int(params.height), int(params.width)
     pixel_point = _page_offset_array(height * width, np.int32, 11).reshape(height, width)
     image = np.zeros((len(CHANNELS), height, width), np.float32)
-    _image_from_columns(cloud, ranges, by_column, pixel_point, image)
+    _gather_into(cloud, ranges, by_column, 1, height, image, pixel_point, True)
     return Projection(rows=rows, cols=cols, ranges=ranges, pixel_point=pixel_point, kept=kept, image=image)
 
 
