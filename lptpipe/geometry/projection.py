@@ -305,7 +305,7 @@ def _gather_into(points, ranges, holders, row_stride, col_stride, image, pixel_p
 
     Into np.zeros, and only where there is something to write: the kernel hands over zeroed pages
     without reading them, where writing all five channels of an np.empty image made the CPU read the
-    5 MB it was about to overwrite (2.5x slower)."""
+    5 MB it was about to overwrite (1.5x slower)."""
     height, width = image.shape[1], image.shape[2]
     for r in range(height):
         for c in range(width):
