@@ -233,8 +233,8 @@ def _scatter_pixels(pixels, ranges, pixel_point, holder_range, kept):
 
 @njit(cache=True)
 def _closest_point_scatter(rows, cols, ranges, valid, height, width):
-    """(pixel_point (H, W), kept, bad): bad is the first valid point outside the image or with a range that
-    is not finite (nothing is scattered then), else -1."""
+    """(pixel_point as a flat column-major (W * H,) table, kept, bad): bad is the first valid point outside
+    the image or with a range that is not finite (nothing is scattered then), else -1."""
     n = rows.shape[0]
     pixels = np.empty(n, np.int32)
     for i in range(n):
@@ -244,25 +244,13 @@ def _closest_point_scatter(rows, cols, ranges, valid, height, width):
         r = rows[i]
         c = cols[i]
         if r < 0 or r >= height or c < 0 or c >= width or not np.isfinite(ranges[i]):
-            return np.full((height, width), -1, np.int32), np.zeros(n, np.bool_), i
+            return np.full(height * width, -1, np.int32), np.zeros(n, np.bool_), i
         pixels[i] = c * height + r
     pixel_point = np.full(height * width, -1, np.int32)
     holder_range = np.full(height * width, np.inf, ranges.dtype)
     kept = np.zeros(n, np.bool_)
     _scatter_pixels(pixels, ranges, pixel_point, holder_range, kept)
-    out = np.empty((height, width), np.int32)
-    _row_major_into(pixel_point, out)
-    return out, kept, -1
-
-
-@njit(cache=True)
-def _row_major_into(column_major, out):
-    """out (H, W) from a flat column-major (W * H,) table, row by row: the writes stream, and the reads of
-    consecutive rows come from the same W cache lines."""
-    height, width = out.shape
-    for r in range(height):
-        for c in range(width):
-            out[r, c] = column_major[c * height + r]
+    return pixel_point, kept, -1
 
 
 def closest_point_image(
@@ -283,13 +271,13 @@ def closest_point_image(
     cols = _point_array("cols", cols, n, np.int32)
     ranges = _point_array("ranges", ranges, n, np.asarray(ranges).dtype)
     valid = _point_array("valid", valid, n, np.bool_)
-    pixel_point, kept, bad = _closest_point_scatter(rows, cols, ranges, valid, int(height), int(width))
+    by_column, kept, bad = _closest_point_scatter(rows, cols, ranges, valid, int(height), int(width))
     if bad >= 0:
         raise ValueError(
             f"point {bad} is marked valid but its pixel ({rows[bad]}, {cols[bad]}) is outside the "
             f"{height} x {width} image or its range ({ranges[bad]}) is not finite"
         )
-    return pixel_point, kept
+    return np.ascontiguousarray(by_column.reshape(int(width), int(height)).T), kept
 
 
 def pixel_mask(pixel_point: np.ndarray) -> np.ndarray:
@@ -361,6 +349,10 @@ def range_image(points: np.ndarray, pixel_point: np.ndarray, ranges: np.ndarray 
 
 _PAGE = 4096
 _STAGGER = 320  # bytes between the page offsets of the arrays that one loop reads and writes together
+# The page-offset slot of every scratch buffer and output of the fused path, each its own.
+_SLOTS = {name: slot for slot, name in enumerate(
+    ("x", "y", "z", "rho", "holder", "pixel_point", "pixels", "ranges", "rows", "cols", "kept", "pixel_point_out")
+)}
 
 
 def _page_offset_array(n: int, dtype: type, slot: int) -> np.ndarray:
@@ -370,7 +362,7 @@ def _page_offset_array(n: int, dtype: type, slot: int) -> np.ndarray:
     elements of x, y, z, rho, ranges, rows, ... share their low 12 address bits, and the CPU takes
     each load that follows a store to another of them for a possible dependency (4K aliasing): with
     every array at the same offset the fused front ran 1.5x slower (1.55 against 1.0 ms per triplet).
-    Slots 0 to 12 lie at distinct offsets, none within 100 bytes of numpy's usual 16."""
+    Slots 0 to 12 lie at distinct offsets, none within 100 bytes of numpy's usual 16 (_SLOTS uses 0-11)."""
     itemsize = np.dtype(dtype).itemsize
     raw = np.empty(max(n, 1) * itemsize + _PAGE, np.uint8)
     start = (128 + _STAGGER * slot - raw.ctypes.data) % _PAGE
@@ -378,18 +370,16 @@ def _page_offset_array(n: int, dtype: type, slot: int) -> np.ndarray:
 
 
 class _Scratch(threading.local):
-    """Per-thread buffers that only grow, each at its own page offset; a view of the first n elements is
-    handed out."""
+    """Per-thread buffers that only grow, each at its page offset of _SLOTS; a view of the first n elements
+    is handed out."""
 
     def __init__(self) -> None:
         self.buffers: dict[str, np.ndarray] = {}
-        self.slots: dict[str, int] = {}
 
     def take(self, name: str, n: int, dtype: type) -> np.ndarray:
         buffer = self.buffers.get(name)
         if buffer is None or buffer.shape[0] < n or buffer.dtype != dtype:
-            slot = self.slots.setdefault(name, len(self.slots))
-            buffer = _page_offset_array(max(n, 1), dtype, slot)
+            buffer = _page_offset_array(max(n, 1), dtype, _SLOTS[name])
             self.buffers[name] = buffer
         return buffer[:n]
 
@@ -431,8 +421,7 @@ def _fused_front(
     if points.dtype != np.float32:
         points = points.astype(np.float32)
     x, y, z, rho = (_scratch.take(name, n, np.float32) for name in ("x", "y", "z", "rho"))
-    # The outputs take slots 7-10, after the scratch buffers' (x, y, z, rho, holder, pixel_point, pixels).
-    ranges = _page_offset_array(n, np.float32, 7)
+    ranges = _page_offset_array(n, np.float32, _SLOTS["ranges"])
     _split_and_range(points, x, y, z, rho, ranges)
     # In place (rho becomes the pitch, x the azimuth): two buffers fewer to bring through the cache.
     with np.errstate(invalid="ignore", over="ignore"):
@@ -443,8 +432,8 @@ def _fused_front(
     pixel_point = _scratch.take("pixel_point", height * width, np.int32)
     holder_range.fill(np.inf)
     pixel_point.fill(EMPTY_POINT)
-    rows, cols = _page_offset_array(n, np.int32, 8), _page_offset_array(n, np.int32, 9)
-    kept = _page_offset_array(n, np.bool_, 10)
+    rows, cols = _page_offset_array(n, np.int32, _SLOTS["rows"]), _page_offset_array(n, np.int32, _SLOTS["cols"])
+    kept = _page_offset_array(n, np.bool_, _SLOTS["kept"])
     kept.fill(False)
     fov_up = math.radians(params.fov_up_deg)
     fov = fov_up - math.radians(params.fov_down_deg)
@@ -487,7 +476,7 @@ def project_points(points: np.ndarray, valid: np.ndarray | None, params: Project
     cloud = np.ascontiguousarray(points, dtype=np.float32)  # once, for both passes
     rows, cols, ranges, kept, by_column = _fused_front(cloud, valid, params)
     height, width = int(params.height), int(params.width)
-    pixel_point = _page_offset_array(height * width, np.int32, 11).reshape(height, width)
+    pixel_point = _page_offset_array(height * width, np.int32, _SLOTS["pixel_point_out"]).reshape(height, width)
     image = np.zeros((len(CHANNELS), height, width), np.float32)
     _gather_into(cloud, ranges, by_column, 1, height, image, pixel_point, True)
     return Projection(rows=rows, cols=cols, ranges=ranges, pixel_point=pixel_point, kept=kept, image=image)
