@@ -12,9 +12,8 @@ the memory that side freed, which glibc hands back to the kernel, as page faults
 evicted; in a stage, triplet follows triplet); every output is checked to be identical to the other
 side's, and the table gives the median and the fastest of the warm runs in CPU time of this process
 (time.process_time: user and system, page faults included), which other processes on a shared machine
-disturb far less than wall time. Both sides run on one thread by
-default (lptpipe's kernels are serial; --torch-threads changes the reference's, whose CPU time then
-adds up over its threads).
+disturb far less than wall time. Both sides run on one thread by default (lptpipe's kernels are serial;
+--torch-threads changes the reference's, whose CPU time then adds up over its threads).
 KNN is timed on two label images: the ground truth of each pixel's point, whose uniform segments let
 lptpipe skip the neighbour search for most points, and the same with 30 % of the pixels relabelled at
 random, where almost no window is uniform (close to lptpipe's worst case).

@@ -11,7 +11,6 @@ lptpipe/assets/efficientlpt-lite.check.json beside the checkpoint, with the chec
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 import tempfile
@@ -26,6 +25,7 @@ from lptpipe.data.nuscenes import NuScenesReader  # noqa: E402
 from lptpipe.data.synth import make_dataset  # noqa: E402
 from lptpipe.evaluation.evaluate import evaluate  # noqa: E402
 from lptpipe.inference.model_backend import DEFAULT_CHECKPOINT  # noqa: E402
+from lptpipe.training.checkpointing import sha256  # noqa: E402
 from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings  # noqa: E402
 
 KEYS = ("PAT", "PQ", "TQ", "PTQ", "LSTQ", "mIoU")
@@ -45,7 +45,7 @@ def shipped_check(checkpoint: Path, scratch: Path) -> dict:
         raise SystemExit(result.summary())
     metrics = evaluate(reader, "mini_val", WorkDirPredictions(work, reader, scenes), task="tracking")
     return {
-        "checkpoint_sha256": hashlib.sha256(checkpoint.read_bytes()).hexdigest(),
+        "checkpoint_sha256": sha256(checkpoint),
         "dataset": {**MINI_FIXTURE, "split": "mini_val"},
         "tracking": {key: metrics["tracking"]["all"][key] for key in KEYS},
     }

@@ -6,7 +6,7 @@
 # with that model on synthetic mini_val (the devkit's metrics).
 #
 #   benchmarks/train_default.sh                 # everything; run it again to resume an interrupted training
-#   ITERS=200 benchmarks/train_default.sh       # the same commands, a short run (a separate run folder)
+#   ITERS=200 CYCLE2=0 benchmarks/train_default.sh   # the same commands, a short run (a separate run folder)
 #
 # Seeds: the training world is seed 7; the evaluation world is the mini dataset of seed 0 (the one the
 # tests and benchmarks/oracle_ceiling.py use; seed 1 is kept for a second evaluation world). The training

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 
 import pytest
@@ -11,6 +10,7 @@ from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.evaluation.evaluate import evaluate
 from lptpipe.inference.model_backend import DEFAULT_CHECKPOINT, resolve_checkpoint
 from lptpipe.model.checkpoint import load_checkpoint
+from lptpipe.training.checkpointing import sha256
 from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings
 
 RECORD = DEFAULT_CHECKPOINT.with_suffix(".check.json")
@@ -23,7 +23,7 @@ def test_the_shipped_checkpoint_is_installed_small_and_loads_on_the_cpu():
     assert model.config.name == "efficientlpt-lite"
     assert not model.training
     record = json.loads(RECORD.read_text())
-    assert record["checkpoint_sha256"] == hashlib.sha256(DEFAULT_CHECKPOINT.read_bytes()).hexdigest()
+    assert record["checkpoint_sha256"] == sha256(DEFAULT_CHECKPOINT)
 
 
 @pytest.mark.slow
