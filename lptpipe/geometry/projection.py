@@ -134,21 +134,23 @@ def point_angles(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 @njit(cache=True)
 def _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixels):
     """rows, cols and the column-major pixel index col * height + row (the scatter's tables' layout, see
-    _scatter_pixels) of every point, -1 for an invalid one."""
+    _scatter_pixels) of every point, -1 for an invalid one.
+
+    Without branches, so that it vectorises: every point is binned and an invalid one's garbage (NaN angles)
+    is replaced by -1 with a select. Clamping the floored float before converting it equals converting
+    first, as the angles bound it far inside int32."""
+    last_row = np.float64(height - 1)
+    last_col = np.float64(width - 1)
     for i in range(pitch.shape[0]):
         # A finite range means finite coordinates whose squares do not overflow float32.
-        if not (valid[i] and np.isfinite(ranges[i])):
-            rows[i] = -1
-            cols[i] = -1
-            pixels[i] = -1
-            continue
-        v = math.floor((fov_up - np.float64(pitch[i])) / fov * height)
-        u = math.floor(0.5 * (np.float64(azimuth[i]) / math.pi + 1.0) * width)
-        r = min(max(v, 0), height - 1)
-        c = min(max(u, 0), width - 1)
+        ok = valid[i] & np.isfinite(ranges[i])
+        v = np.floor((fov_up - np.float64(pitch[i])) / fov * height)
+        u = np.floor(0.5 * (np.float64(azimuth[i]) / math.pi + 1.0) * width)
+        r = np.int32(min(max(v, 0.0), last_row)) if ok else np.int32(-1)
+        c = np.int32(min(max(u, 0.0), last_col)) if ok else np.int32(-1)
         rows[i] = r
         cols[i] = c
-        pixels[i] = c * height + r
+        pixels[i] = c * height + r if ok else np.int32(-1)
 
 
 @njit(cache=True)
@@ -405,10 +407,14 @@ def _split_and_range(points, x, y, z, rho, ranges):
 @njit(cache=True)
 def _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixels, pixel_point,
                      holder_range, kept):
-    """_bin_angles then _scatter_pixels (same expressions, same ties) into the flat pixel_point (all -1) and
-    holder_range (all +inf), and kept (all False). Separate loops: the binning vectorises alone, and one
-    loop doing both ran at a third of the speed."""
+    """_bin_angles then _scatter_pixels (same expressions, same ties) into the flat pixel_point and
+    holder_range, and kept, whatever they held. Separate loops: the binning vectorises alone, and one
+    loop doing both ran at a third of the speed. The tables are reset between the two, not before the
+    binning: the binning's 2.5 MB of traffic would push them out of the cache again (5 % on a triplet)."""
     _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixels)
+    holder_range[:] = np.inf
+    pixel_point[:] = EMPTY_POINT
+    kept[:] = False
     _scatter_pixels(pixels, ranges, pixel_point, holder_range, kept)
 
 
@@ -430,11 +436,8 @@ def _fused_front(
     height, width = int(params.height), int(params.width)
     holder_range = _scratch.take("holder", height * width, np.float32)
     pixel_point = _scratch.take("pixel_point", height * width, np.int32)
-    holder_range.fill(np.inf)
-    pixel_point.fill(EMPTY_POINT)
     rows, cols = _page_offset_array(n, np.int32, _SLOTS["rows"]), _page_offset_array(n, np.int32, _SLOTS["cols"])
     kept = _page_offset_array(n, np.bool_, _SLOTS["kept"])
-    kept.fill(False)
     fov_up = math.radians(params.fov_up_deg)
     fov = fov_up - math.radians(params.fov_down_deg)
     _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols,
