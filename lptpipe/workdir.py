@@ -66,6 +66,17 @@ class RunSettings:
     def params(self) -> StageParams:
         return apply_overrides(load_stage_defaults(), list(self.overrides))
 
+    def checked_params(self) -> StageParams:
+        """params(), each section checked by its stage of stages.STAGES (ConfigError): what a new run must
+        pass before it is recorded. status and submit read params() unchecked: a work dir made with
+        infer.device = cuda is still listed and submitted on a machine without a GPU."""
+        from lptpipe.pipeline.plan import check_stage_params
+        from stages import STAGES
+
+        params = self.params()
+        check_stage_params(STAGES, params)
+        return params
+
 
 def load_settings(work_dir: Path) -> RunSettings:
     return RunSettings.from_json(load_run_config(work_dir), Path(work_dir) / RUN_CONFIG_NAME)

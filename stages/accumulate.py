@@ -14,7 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from lptpipe.geometry.accumulate import MemberScan, merge_scans, triplet_members
+from lptpipe.geometry.accumulate import MemberScan, check_num_scans, merge_scans, triplet_members
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.parquet_io import RowGroupWriter
 from lptpipe.pipeline.stage import Stage, StageContext
@@ -48,10 +48,14 @@ def num_scans_of(path: Path) -> int:
         raise WorkFileError(path, "no num_scans in the schema metadata: rerun the accumulate stage") from None
 
 
+def check_params(params: Mapping[str, Any]) -> None:
+    check_num_scans(params["num_scans"])
+
+
 def run(ctx: StageContext) -> None:
     resources: PipelineResources = ctx.resources
     keyframes = resources.scene(ctx.scene).keyframes
-    num_scans = int(ctx.params["num_scans"])
+    num_scans = check_num_scans(ctx.params["num_scans"])
     loaded: dict[int, MemberScan] = {}  # only the scans the next triplet still needs: bounded memory
     invalid: list[str] = []
     schema = SCHEMA.with_metadata({"num_scans": str(num_scans)})
@@ -85,4 +89,4 @@ def run(ctx: StageContext) -> None:
         ctx.note("points with NaN or infinite values were marked invalid in " + ", ".join(invalid))
 
 
-STAGE = Stage("accumulate", "1", run, upstream=(), params="accumulate", inputs=inputs)
+STAGE = Stage("accumulate", "1", run, upstream=(), params="accumulate", inputs=inputs, check=check_params)

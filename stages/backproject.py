@@ -6,10 +6,13 @@ hidden points (those whose pixel keeps a closer point) included. Invalid points 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 import pyarrow as pa
 
-from lptpipe.geometry.knn import knn_vote
+from lptpipe.geometry.knn import check_knn_params, knn_vote
 from lptpipe.inference.panoptic import panoptic_ids
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.stage import Stage, StageContext
@@ -29,6 +32,10 @@ def range_image_of_kept(
     image = np.full((height, width), -1.0, dtype=np.float32)
     image[rows[kept].astype(np.int64), cols[kept].astype(np.int64)] = ranges[kept]
     return image
+
+
+def check_params(params: Mapping[str, Any]) -> None:
+    check_knn_params(params["window"], params["k"], params["cutoff"], params["sigma"])
 
 
 def run(ctx: StageContext) -> None:
@@ -64,4 +71,4 @@ def run(ctx: StageContext) -> None:
             out.write({"semantic": ids.id_class[votes], "instance": ids.id_instance[votes]})
 
 
-STAGE = Stage("backproject", "1", run, upstream=("project", "infer"), params="backproject")
+STAGE = Stage("backproject", "1", run, upstream=("project", "infer"), params="backproject", check=check_params)

@@ -47,6 +47,22 @@ def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> Inf
     raise ConfigError(f"infer.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
 
 
+def check_params(params: Mapping[str, Any]) -> None:
+    """backend, batch_size and (for the network) a device and autocast that go together; whether this
+    machine has the device is asked when the backend is made, so that a run made on a GPU resumes its
+    later stages on a CPU machine."""
+    backend = params["backend"]
+    if backend not in BACKENDS:
+        raise ConfigError(f"infer.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    batch_size = params["batch_size"]
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ConfigError(f"infer.batch_size must be at least 1, got {batch_size!r}")
+    if backend == "model":
+        from lptpipe.inference.model_backend import parse_device
+
+        parse_device(str(params["device"]), bool(params["autocast"]))
+
+
 def inputs(scene: str, params: Mapping[str, Any], resources: PipelineResources) -> list[Path]:
     backend = params["backend"]
     if backend == "oracle":
@@ -124,10 +140,9 @@ def _triplets(ctx: StageContext, needs_gt: bool) -> Iterator[TripletInput]:
 
 
 def run(ctx: StageContext) -> None:
+    check_params(ctx.params)
     backend = make_backend(ctx.params, ctx.resources)
     batch_size = int(ctx.params["batch_size"])
-    if batch_size < 1:
-        raise ConfigError(f"infer.batch_size must be at least 1, got {batch_size}")
     num = len(ctx.resources.scene(ctx.scene).keyframes)
     with RowGroupWriter(ctx.output, SCHEMA) as out:
         batch: list[TripletInput] = []
@@ -142,4 +157,4 @@ def run(ctx: StageContext) -> None:
                 out.write(panoptic_columns(panoptic))
 
 
-STAGE = Stage("infer", "1", run, upstream=("accumulate", "project"), params="infer", inputs=inputs)
+STAGE = Stage("infer", "1", run, upstream=("accumulate", "project"), params="infer", inputs=inputs, check=check_params)

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import ProjectionParams, project_pixels
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
@@ -47,10 +50,18 @@ def image_size(path: Path) -> tuple[int, int]:
         raise WorkFileError(path, "no range image size in the schema metadata: rerun the project stage") from None
 
 
+def check_params(params: Mapping[str, Any]) -> ProjectionParams:
+    """The [project] parameters, within what the stage's int16 pixel columns can hold."""
+    projection = ProjectionParams.from_mapping(params)
+    if projection.height > 32767 or projection.width > 32767:
+        raise ConfigError(
+            f"project: image {projection.height} x {projection.width} does not fit int16 pixel coordinates"
+        )
+    return projection
+
+
 def run(ctx: StageContext) -> None:
-    params = ProjectionParams.from_mapping(ctx.params)
-    if params.height > 32767 or params.width > 32767:
-        raise ValueError(f"project: image {params.height} x {params.width} does not fit int16 pixel coordinates")
+    params = check_params(ctx.params)
     schema = SCHEMA.with_metadata({"height": str(params.height), "width": str(params.width)})
     with (
         RowGroupReader(ctx.upstream_path("accumulate"), accumulate.SCHEMA) as src,
@@ -70,4 +81,4 @@ def run(ctx: StageContext) -> None:
             )
 
 
-STAGE = Stage("project", "1", run, upstream=("accumulate",), params="project")
+STAGE = Stage("project", "1", run, upstream=("accumulate",), params="project", check=check_params)

@@ -6,6 +6,9 @@ scan (challenge class * 1000 + track id), as the submission encodes it.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 import pyarrow as pa
 
@@ -25,6 +28,10 @@ def members_of(group: pa.Table) -> list[tuple[int, np.ndarray, np.ndarray]]:
     starts = np.flatnonzero(np.r_[True, scan[1:] != scan[:-1]])
     ends = np.r_[starts[1:], len(scan)]
     return [(int(scan[a]), semantic[a:b], instance[a:b]) for a, b in zip(starts, ends, strict=True)]
+
+
+def check_params(params: Mapping[str, Any]) -> None:
+    StitchParams.from_mapping(params)
 
 
 def run(ctx: StageContext) -> None:
@@ -49,4 +56,4 @@ def run(ctx: StageContext) -> None:
         ctx.note(f"{reused} track ids in all were given again because a class ran out of its 999 ids")
 
 
-STAGE = Stage("stitch", "1", run, upstream=("accumulate", "segregate"), params="stitch")
+STAGE = Stage("stitch", "1", run, upstream=("accumulate", "segregate"), params="stitch", check=check_params)

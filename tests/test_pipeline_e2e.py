@@ -240,6 +240,21 @@ def test_bad_command_lines_are_clear_errors(mini_root, tmp_path):
     assert code == 2 and "run.json" in out
 
 
+def test_a_parameter_out_of_range_stops_the_command_before_any_work_and_keeps_the_run(oracle_run, mini_root):
+    # Each stage's check runs before anything is recorded or computed: the finished run in the work
+    # dir, its run.json and every stage output stay as they were.
+    before = file_bytes(oracle_run)
+    for override, message in [
+        ("stitch.iou_threshold=1.5", "stitch.iou_threshold must lie in [0, 1), got 1.5"),
+        ("project.height=0", "project.height must be a positive integer, got 0"),
+        ("backproject.window=4", "backproject.window must be a positive odd integer, got 4"),
+    ]:
+        code, out = run_val(mini_root, oracle_run, "--set", override)
+        assert code == 2 and message in out, out
+        assert "stage run(s)" not in out, out
+    assert file_bytes(oracle_run) == before
+
+
 def test_oracle_on_a_split_without_ground_truth_stops_at_once(tmp_path):
     from lptpipe.data.synth import make_dataset
 

@@ -6,6 +6,8 @@ import pytest
 
 from lptpipe.errors import ConfigError
 from lptpipe.pipeline.params import apply_overrides, load_stage_defaults, split_override
+from lptpipe.pipeline.plan import check_stage_params
+from stages import STAGES
 
 
 def _manifest_file() -> dict:
@@ -98,3 +100,50 @@ def test_manifest_errors_name_the_file(tmp_path):
 def test_split_override_keeps_the_value_whole():
     assert split_override("infer.device=cuda:0") == ("infer", ["device"], "cuda:0")
     assert split_override(" stitch.iou_threshold = 0.25 ") == ("stitch", ["iou_threshold"], "0.25")
+
+
+def test_the_default_parameters_pass_every_stage_check():
+    check_stage_params(STAGES, load_stage_defaults())
+    assert all(stage.check is not None for stage in STAGES if stage.params is not None)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("accumulate.num_scans=0", "accumulate.num_scans must be a positive integer, got 0"),
+        ("project.height=0", "project.height must be a positive integer, got 0"),
+        ("project.width=40000", "image 128 x 40000 does not fit int16 pixel coordinates"),
+        ("project.fov_up_deg=-40", "project.fov_up_deg (-40.0) must be above project.fov_down_deg"),
+        ("infer.backend=magic", "infer.backend must be one of oracle, model, got 'magic'"),
+        ("infer.batch_size=0", "infer.batch_size must be at least 1, got 0"),
+        ("infer.device=tpu", "infer.device must be 'cpu' or 'cuda'"),
+        ("infer.autocast=true", "infer.autocast = true needs infer.device = cuda"),
+        ("backproject.window=4", "backproject.window must be a positive odd integer, got 4"),
+        ("backproject.k=26", "backproject.k must be an integer in 1..window^2 = 25, got 26"),
+        ("backproject.cutoff=-1", "backproject.cutoff must be a finite distance >= 0"),
+        ("backproject.sigma=0", "backproject.sigma must be a positive number, got 0.0"),
+        ("stitch.iou_threshold=1", "stitch.iou_threshold must lie in [0, 1), got 1.0"),
+        ("stitch.min_overlap_points=0", "stitch.min_overlap_points must be at least 1, got 0"),
+    ],
+)
+def test_each_stage_checks_its_parameters_before_any_scene_runs(override, message):
+    params = apply_overrides(load_stage_defaults(), [override])
+    with pytest.raises(ConfigError) as raised:
+        check_stage_params(STAGES, params)
+    assert message in str(raised.value)
+
+
+def test_the_up_front_check_asks_what_the_settings_say_not_what_this_machine_has():
+    # device and autocast belong to the network: an oracle run may carry anything there
+    check_stage_params(STAGES, apply_overrides(load_stage_defaults(), ["infer.backend=oracle", "infer.device=tpu"]))
+    # a run made for a GPU passes the check anywhere (its later stages resume on a CPU machine); the
+    # network backend refuses it where this torch has no CUDA device, when the infer stage makes it
+    import torch
+
+    from lptpipe.inference.model_backend import check_device
+
+    cuda = apply_overrides(load_stage_defaults(), ["infer.device=cuda", "infer.autocast=true"])
+    check_stage_params(STAGES, cuda)
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="no usable CUDA device"):
+            check_device("cuda", True)

@@ -441,6 +441,17 @@ def test_bad_calls_are_config_errors(toy):
         run(tmp_path, res, scenes=["scene-0001", "scene-0001"])
     with pytest.raises(ConfigError, match="jobs must be a positive integer"):
         run(tmp_path, res, jobs=0)
+
+    def power_at_least_one(params):
+        if params["power"] < 1:
+            raise ConfigError(f"square.power must be at least 1, got {params['power']}")
+
+    checked = (NUMBERS, replace(SQUARE, check=power_at_least_one), TOTAL)
+    with pytest.raises(ConfigError, match=r"square\.power must be at least 1, got 0"):
+        run(tmp_path, res, work="checked", stages=checked, overrides=["square.power=0"])
+    assert not (tmp_path / "checked").exists()  # refused before the work dir was made
+    with pytest.raises(ConfigError, match="check must be a function"):
+        Stage("square", "1", write_nothing, check="power >= 1")
     local = Stage("numbers", "1", lambda ctx: None, params="numbers", inputs=NUMBERS.inputs)
     with pytest.raises(ConfigError, match="must be picklable"):
         run(tmp_path, res, stages=(local,), jobs=2)

@@ -59,7 +59,7 @@ def demo(
         checkpoint=str(checkpoint.resolve()) if checkpoint else None,
         jobs=jobs,
     )
-    settings.params()
+    settings.checked_params()
     record_settings(work, settings)
     result = execute(work, settings, scenes=scenes)
     typer.echo(result.summary(), err=True)

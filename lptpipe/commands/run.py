@@ -73,7 +73,7 @@ def run(
         checkpoint=str(Path(checkpoint).resolve()) if checkpoint else None,
         jobs=jobs,
     )
-    params = settings.params()  # a bad --set fails here, before anything is recorded
+    params = settings.checked_params()  # a bad --set fails here, before anything is recorded
     if params["infer"]["backend"] == "oracle" and not reader.has_panoptic:
         raise ConfigError(
             f"{Path(data) / version}: no panoptic ground truth (panoptic.json), so the oracle backend cannot run "

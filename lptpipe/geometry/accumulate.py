@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from lptpipe.errors import ConfigError
 from lptpipe.geometry.transforms import relative_transform, transform_points
 
 
@@ -76,6 +78,13 @@ def merge_scans(members: Sequence[MemberScan]) -> Triplet:
         member=np.concatenate(member),
         point_index=np.concatenate(index),
     )
+
+
+def check_num_scans(num_scans: Any) -> int:
+    """accumulate.num_scans as an int; ConfigError unless it is a positive integer."""
+    if isinstance(num_scans, bool) or not isinstance(num_scans, int | np.integer) or num_scans < 1:
+        raise ConfigError(f"accumulate.num_scans must be a positive integer, got {num_scans!r}")
+    return int(num_scans)
 
 
 def triplet_members(keyframe: int, num_scans: int) -> list[int]:

@@ -38,7 +38,7 @@ VOID_LABEL = 0
 
 def inverse_gaussian_weights(window: int, sigma: float) -> np.ndarray:
     """(window * window,) float32 weights 1 - G in row-major window order, G a Gaussian normalised to sum 1."""
-    _check_params(window, 1, 0.0, sigma)
+    check_knn_params(window, 1, 0.0, sigma)
     offsets = np.arange(window, dtype=np.float64) - (window - 1) / 2.0
     squared = offsets[:, None] ** 2 + offsets[None, :] ** 2
     gaussian = np.exp(-squared / (2.0 * sigma * sigma))
@@ -46,7 +46,8 @@ def inverse_gaussian_weights(window: int, sigma: float) -> np.ndarray:
     return (1.0 - gaussian).reshape(-1).astype(np.float32)
 
 
-def _check_params(window: int, k: int, cutoff: float, sigma: float) -> None:
+def check_knn_params(window: int, k: int, cutoff: float, sigma: float) -> None:
+    """ConfigError naming the [backproject] parameter that is out of range."""
     if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
         raise ConfigError(f"backproject.window must be a positive odd integer, got {window!r}")
     if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 1 <= k <= window * window:
@@ -210,7 +211,7 @@ def knn_vote(
     0..num_labels-1 (0 = void; num_labels defaults to max + 1 and only validates here); rows, cols (P,)
     int32, -1 for a point without a pixel; ranges (P,) float32, finite for every point with a pixel.
     """
-    _check_params(window, k, cutoff, sigma)
+    check_knn_params(window, k, cutoff, sigma)
     range_img = np.ascontiguousarray(range_img, dtype=np.float32)
     label_img = np.asarray(label_img)
     if range_img.ndim != 2 or label_img.shape != range_img.shape:

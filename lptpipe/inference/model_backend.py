@@ -45,20 +45,28 @@ def resolve_checkpoint(path: str | Path | None) -> Path:
     return resolved.resolve()
 
 
-def _check_device(device: str, autocast: bool) -> torch.device:
+def parse_device(device: str, autocast: bool) -> torch.device:
+    """infer.device parsed; ConfigError for an unknown device, or autocast on the CPU. Whether this machine
+    has the device is check_device's question (a run made on a GPU still resumes its CPU stages elsewhere)."""
     try:
         parsed = torch.device(device)
     except (RuntimeError, TypeError) as e:
         raise ConfigError(f"infer.device must be 'cpu' or 'cuda', got {device!r} ({e})") from None
     if parsed.type not in ("cpu", "cuda"):
         raise ConfigError(f"infer.device must be 'cpu' or 'cuda', got {device!r}")
-    if parsed.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"infer.device is {device!r} but this torch has no usable CUDA device; use device cpu")
     if autocast and parsed.type != "cuda":
         raise ConfigError(
             "infer.autocast = true needs infer.device = cuda: bf16 autocast runs on the GPU only (on the CPU it "
             "would be slower and change the results); set infer.autocast = false for CPU runs"
         )
+    return parsed
+
+
+def check_device(device: str, autocast: bool) -> torch.device:
+    """parse_device, and a ConfigError where the device is CUDA and this torch has none."""
+    parsed = parse_device(device, autocast)
+    if parsed.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"infer.device is {device!r} but this torch has no usable CUDA device; use device cpu")
     return parsed
 
 
@@ -108,7 +116,7 @@ class ModelBackend:
     def __init__(
         self, model: EfficientLPT, checkpoint: Path, device: str | torch.device = "cpu", autocast: bool = False
     ) -> None:
-        self.device = _check_device(str(device), autocast)
+        self.device = check_device(str(device), autocast)
         self.model = model.to(self.device).eval()
         self.checkpoint = Path(checkpoint)
         self.autocast = bool(autocast)
@@ -116,7 +124,7 @@ class ModelBackend:
     @classmethod
     def from_checkpoint(cls, path: str | Path | None, *, device: str = "cpu", autocast: bool = False) -> ModelBackend:
         checkpoint = resolve_checkpoint(path)
-        target = _check_device(device, autocast)  # before loading, so a bad setting fails fast
+        target = check_device(device, autocast)  # before loading, so a bad setting fails fast
         return cls(load_checkpoint(checkpoint, device=target), checkpoint, target, autocast)
 
     def needs_ground_truth(self) -> bool:

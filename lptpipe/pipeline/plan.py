@@ -64,6 +64,13 @@ def check_param_sections(graph: StageGraph, params: Mapping[str, Mapping[str, An
         stage_params(stage, params)
 
 
+def check_stage_params(stages: Iterable[Stage], params: Mapping[str, Mapping[str, Any]]) -> None:
+    """Each stage's own check of its effective parameters (ConfigError naming the parameter)."""
+    for stage in stages:
+        if stage.check is not None:
+            stage.check(stage_params(stage, params))
+
+
 def input_paths(listed: Iterable[Any], stage: str) -> tuple[Path, ...]:
     """The paths an inputs function returned, checked to be path-like."""
     if isinstance(listed, str | os.PathLike):

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from lptpipe.errors import ConfigError
 from lptpipe.pipeline.fingerprint import DigestCache
 from lptpipe.pipeline.graph import StageGraph
-from lptpipe.pipeline.plan import ScenePlan, check_param_sections, plan_scene
+from lptpipe.pipeline.plan import ScenePlan, check_param_sections, check_stage_params, plan_scene
 from lptpipe.pipeline.pool import check_picklable, run_in_workers
 from lptpipe.pipeline.progress import quiet_progress, tqdm_progress
 from lptpipe.pipeline.result import RunResult, SceneResult
@@ -51,12 +51,14 @@ def run_pipeline(
     from_stage: rerun that stage and everything downstream of it even if up to date.
     only_stage: run only that stage (rerun), if its upstream outputs are done and current.
     digests: the raw-input digest memo; pass one to share it between calls (e.g. run then status).
-    Raises ConfigError for a bad call (unknown stage, missing parameter section, bad scene name);
+    Raises ConfigError for a bad call (unknown stage, missing parameter section, a parameter a stage's
+    check refuses, bad scene name), before any scene runs;
     failures of scenes are reported in the result, never raised.
     """
     graph = StageGraph(stages)
     selection = graph.select(from_stage, only_stage)
     check_param_sections(graph, params)
+    check_stage_params(graph.stages, params)
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ConfigError(f"jobs must be a positive integer, got {jobs!r}")
     if isinstance(scenes, str):

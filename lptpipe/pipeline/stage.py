@@ -31,6 +31,9 @@ class ProgressFn(Protocol):
 # inputs(scene, params, resources) -> the raw files the stage reads for that scene, in a meaningful order.
 InputsFn = Callable[[str, Mapping[str, Any], Any], Iterable[str | os.PathLike[str]]]
 
+# check(params) raises ConfigError for a value the stage cannot run with.
+CheckFn = Callable[[Mapping[str, Any]], None]
+
 
 @dataclass
 class StageContext:
@@ -75,7 +78,9 @@ class Stage:
     name: also the output file name, `<name>.parquet`. version: bump it whenever the function's output
     changes for the same inputs, so existing outputs become stale. params: the section of stages.toml
     the stage reads (None: no parameters). inputs: lists the raw files that enter the fingerprint by
-    content (scans, tables, checkpoint); None: the stage reads only its upstream outputs.
+    content (scans, tables, checkpoint); None: the stage reads only its upstream outputs. check: tests
+    the stage's parameters before any scene runs, so that a value out of range stops the command at
+    once rather than failing every scene after the stages before it have run.
     """
 
     name: str
@@ -84,6 +89,7 @@ class Stage:
     upstream: Sequence[str] = ()
     params: str | None = None
     inputs: InputsFn | None = None
+    check: CheckFn | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not STAGE_NAME.match(self.name):
@@ -94,6 +100,8 @@ class Stage:
             raise ConfigError(f"stage {self.name!r}: run must be a function taking a StageContext")
         if self.inputs is not None and not callable(self.inputs):
             raise ConfigError(f"stage {self.name!r}: inputs must be a function (scene, params, resources)")
+        if self.check is not None and not callable(self.check):
+            raise ConfigError(f"stage {self.name!r}: check must be a function taking the stage's parameters")
         if isinstance(self.upstream, str):
             raise ConfigError(f"stage {self.name!r}: upstream must be a sequence of stage names, not a string")
         upstream = tuple(self.upstream)

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from lptpipe.errors import ConfigError
+from lptpipe.geometry.accumulate import check_num_scans
 from lptpipe.manifests import load_manifest
 from lptpipe.pipeline.params import apply_overrides
 from lptpipe.training.config import TrainingConfig, load_training_config
@@ -129,9 +130,7 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
     model_config = ModelConfig.from_dict(params["model"])
     training = TrainingConfig.from_dict({**params["training"], **_explicit(options)}, "training options")
     projection = ProjectionParams.from_mapping(params["project"])
-    num_scans = params["accumulate"]["num_scans"]
-    if isinstance(num_scans, bool) or not isinstance(num_scans, int) or num_scans < 1:
-        raise ConfigError(f"accumulate.num_scans must be a positive integer, got {num_scans!r}")
+    num_scans = check_num_scans(params["accumulate"]["num_scans"])
     if init_imagenet is not None and not resume and not Path(init_imagenet).is_file():
         raise ConfigError(f"{init_imagenet}: --init-imagenet file not found")
 
