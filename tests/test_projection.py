@@ -121,8 +121,11 @@ def test_two_points_in_one_pixel_keep_the_closest_in_either_order():
 
 
 def test_an_exact_range_tie_goes_to_the_lower_index():
-    same = _direction(-60.0, -20.0, 7.0)
-    xyz = [_direction(-60.0, -20.0, 9.0), same, same, same]
+    # In the middle of a pixel: SMALL's rows and columns end at multiples of 10 and 60 degrees, where the
+    # float32 rounding of the direction at two distances may fall on either side (as it did with libm's
+    # atan2f on an AVX2-only machine, at -60 / -20 degrees).
+    same = _direction(-75.0, -15.0, 7.0)
+    xyz = [_direction(-75.0, -15.0, 9.0), same, same, same]
     projection = project_points(_cloud(xyz), None, SMALL)
     assert len(set(zip(projection.rows.tolist(), projection.cols.tolist(), strict=True))) == 1
     assert projection.kept.tolist() == [False, True, False, False]
