@@ -34,26 +34,29 @@ SCHEMA = pa.schema(
 BACKENDS = ("oracle", "model")
 
 
-def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> InferenceBackend:
+def backend_name(params: Mapping[str, Any]) -> str:
+    """infer.backend, one of BACKENDS (ConfigError otherwise)."""
     backend = params["backend"]
-    if backend == "oracle":
-        return OracleBackend(seed=int(params["seed"]))
-    if backend == "model":
-        from lptpipe.inference.model_backend import ModelBackend
+    if backend not in BACKENDS:
+        raise ConfigError(f"infer.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    return backend
 
-        return ModelBackend.from_checkpoint(
-            resources.checkpoint, device=str(params["device"]), autocast=bool(params["autocast"])
-        )
-    raise ConfigError(f"infer.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+
+def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> InferenceBackend:
+    if backend_name(params) == "oracle":
+        return OracleBackend(seed=int(params["seed"]))
+    from lptpipe.inference.model_backend import ModelBackend
+
+    return ModelBackend.from_checkpoint(
+        resources.checkpoint, device=str(params["device"]), autocast=bool(params["autocast"])
+    )
 
 
 def check_params(params: Mapping[str, Any]) -> None:
     """backend, batch_size and (for the network) a device and autocast that go together; whether this
     machine has the device is asked when the backend is made, so that a run made on a GPU resumes its
     later stages on a CPU machine."""
-    backend = params["backend"]
-    if backend not in BACKENDS:
-        raise ConfigError(f"infer.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    backend = backend_name(params)
     batch_size = params["batch_size"]
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ConfigError(f"infer.batch_size must be at least 1, got {batch_size!r}")
@@ -64,14 +67,11 @@ def check_params(params: Mapping[str, Any]) -> None:
 
 
 def inputs(scene: str, params: Mapping[str, Any], resources: PipelineResources) -> list[Path]:
-    backend = params["backend"]
-    if backend == "oracle":
+    if backend_name(params) == "oracle":
         return table_files(resources) + keyframe_label_files(scene, resources)
-    if backend == "model":
-        from lptpipe.inference.model_backend import resolve_checkpoint
+    from lptpipe.inference.model_backend import resolve_checkpoint
 
-        return [resolve_checkpoint(resources.checkpoint)]
-    raise ConfigError(f"infer.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    return [resolve_checkpoint(resources.checkpoint)]
 
 
 def panoptic_columns(panoptic: PanopticImage) -> dict[str, np.ndarray]:
