@@ -366,3 +366,105 @@ def test_page_offset_arrays_start_at_distinct_offsets_within_a_page():
         offsets.add(array.ctypes.data % 4096)
     assert len(offsets) == 13
     assert min(abs(offset - 16) for offset in offsets) > 100  # away from where large numpy arrays start
+
+
+# ------------------------------------------------------------------------------------------------
+# The fused path bins most points without arctan2 (lptpipe.geometry.projection._bin_away_from_edges)
+
+
+def _edge_cloud(params: ProjectionParams, seed: int) -> np.ndarray:
+    """(N, 5) points whose angles lie on every row and column edge of params and a few float32 steps to
+    either side of it (up to twice ANGLE_MARGIN), the other angle random; plus the awkward directions:
+    straight behind with either sign of zero, straight up and down, the origin, subnormal coordinates."""
+    from lptpipe.geometry.projection import ANGLE_MARGIN
+
+    rng = np.random.default_rng(seed)
+    fov_up, fov_down = math.radians(params.fov_up_deg), math.radians(params.fov_down_deg)
+    row_edges = fov_up - np.arange(params.height + 1) * (fov_up - fov_down) / params.height
+    col_edges = (2.0 * np.arange(params.width + 1) / params.width - 1.0) * math.pi
+    offsets = np.array([0.0, 1e-7, -1e-7, 3e-7, -3e-7, 1e-6, -1e-6, 0.5, -0.5, 0.9, -0.9, 1.1, -1.1, 2.0, -2.0])
+    offsets[7:] *= ANGLE_MARGIN
+    pitch_on_edge = (row_edges[:, None] + offsets[None, :]).reshape(-1)
+    azimuth_on_edge = (col_edges[:, None] + offsets[None, :]).reshape(-1)
+    pitch = np.concatenate([pitch_on_edge, rng.uniform(fov_down, fov_up, azimuth_on_edge.size)])
+    azimuth = np.concatenate([rng.uniform(-math.pi, math.pi, pitch_on_edge.size), azimuth_on_edge])
+    distance = rng.uniform(0.5, 80.0, pitch.size)
+    xyz = np.column_stack([distance * np.cos(pitch) * np.sin(azimuth), distance * np.cos(pitch) * np.cos(azimuth),
+                           distance * np.sin(pitch)])
+    awkward = [[0.0, -10.0, -1.0], [-0.0, -10.0, -1.0], [0.0, -10.0, 0.0], [-0.0, -0.0, -0.0], [0.0, 0.0, 5.0],
+               [0.0, 0.0, -5.0], [-0.0, 0.0, 3.0], [0.0, 0.0, 0.0], [1e-40, -1e-40, 1e-41], [-1e-44, -3e-44, 0.0],
+               [1e-30, -20.0, -2.0], [-1e-30, -20.0, -2.0], [3.0, 0.0, 0.0], [-3.0, -0.0, 0.0]]
+    return _cloud(np.concatenate([xyz, awkward]).astype(np.float32))
+
+
+def test_the_approximate_atan2_is_within_its_bound():
+    from numba import njit
+
+    from lptpipe.geometry.projection import _ATAN_COEFFICIENTS, _approximate_atan2
+
+    @njit(error_model="numpy")
+    def approximate(num, den, out):
+        for i in range(num.shape[0]):
+            out[i] = _approximate_atan2(num[i], den[i], _ATAN_COEFFICIENTS)
+
+    rng = np.random.default_rng(0)
+    angle = rng.uniform(-math.pi, math.pi, 1_000_000)
+    magnitude = 10.0 ** rng.uniform(-4.0, 4.0, angle.size)
+    # the octants' and the reduction's boundaries: ratios 0, tan(pi/8), 1, and their neighbours in float32
+    t = np.float32(math.tan(math.pi / 8))
+    special_ratios = np.array([0.0, np.nextafter(t, 0), t, np.nextafter(t, 2), np.nextafter(1, 0), 1.0], np.float32)
+    num = np.concatenate([magnitude * np.sin(angle), special_ratios, -special_ratios, np.ones(6), -np.ones(6)])
+    den = np.concatenate([magnitude * np.cos(angle), np.ones(6), -np.ones(6), special_ratios, -special_ratios])
+    num, den = num.astype(np.float32), den.astype(np.float32)
+    out = np.empty(num.size, np.float32)
+    approximate(num, den, out)
+    exact = np.arctan2(num.astype(np.float64), den.astype(np.float64))
+    assert np.abs(out.astype(np.float64) - exact).max() < 4e-7
+    nan = np.empty(1, np.float32)
+    approximate(np.zeros(1, np.float32), np.zeros(1, np.float32), nan)
+    assert np.isnan(nan[0])  # the origin's direction is left to numpy
+
+
+@pytest.mark.parametrize("params", [STAGE, ONE_ROW_PER_BEAM, SMALL, ProjectionParams(7, 300, 89.0, -89.5)],
+                         ids=["stage", "one-row-per-beam", "small", "whole-sphere"])
+def test_points_on_and_near_pixel_edges_get_numpy_s_pixels(params):
+    from lptpipe.geometry.projection import (
+        _ATAN_COEFFICIENTS,
+        _approximate_binning_constants,
+        _bin_away_from_edges,
+        _coordinates,
+        _planar_squared,
+        _ranges_of,
+    )
+
+    points = _edge_cloud(params, seed=params.height)
+    valid = np.ones(points.shape[0], bool)
+    expected_rows, expected_cols = _pixels(points[:, :3], params)  # the step functions: numpy's arctan2 for all
+    ours = _assert_identical_to_reference(points, valid, params)
+    np.testing.assert_array_equal(ours.rows, expected_rows)
+    np.testing.assert_array_equal(ours.cols, expected_cols)
+    # The approximate binning alone: right wherever it did not ask numpy, and wrong at some of the points it
+    # asked about (so the test would catch a margin that is too small to need the fallback at all).
+    x, y, z = _coordinates(points)
+    planar = _planar_squared(x, y)
+    n = points.shape[0]
+    rows, cols, pixels = (np.empty(n, np.int32) for _ in range(3))
+    near_edge = np.empty(n, np.bool_)
+    _bin_away_from_edges(valid, _ranges_of(planar, z), x, y, z, np.sqrt(planar), params.height, params.width,
+                         *_approximate_binning_constants(params), _ATAN_COEFFICIENTS, rows, cols, pixels, near_edge)
+    clear = ~near_edge
+    np.testing.assert_array_equal(rows[clear], expected_rows[clear])
+    np.testing.assert_array_equal(cols[clear], expected_cols[clear])
+    np.testing.assert_array_equal(pixels[clear], expected_cols[clear] * params.height + expected_rows[clear])
+    wrong = (rows != expected_rows) | (cols != expected_cols)
+    assert wrong.any() and not wrong[clear].any()
+    assert 0.05 < near_edge.mean() < 0.95  # the cloud crowds the edges; a triplet sends about 1 % (below)
+
+
+def test_a_triplet_sends_few_points_to_numpy_s_arctan2():
+    from lptpipe.geometry.projection import _scratch
+
+    points, _ = ref.procedural_triplet(0)
+    _assert_identical_to_reference(points, np.ones(points.shape[0], bool), STAGE)
+    near_edge = _scratch.take("near_edge", points.shape[0], np.bool_)
+    assert 0.001 < near_edge.mean() < 0.03

@@ -16,10 +16,12 @@ Frame and image conventions (nuScenes LIDAR_TOP, which is mounted with a yaw of 
   They are never written into the image, and their `kept` flag is False.
 - Each pixel keeps its closest point; an exact range tie goes to the lower point index.
 
-Ranges and angles are computed in float32, the precision the points are stored in, with numpy ufuncs
-(vectorised); the binning into pixels runs in float64 and the per-pixel scatter in numba. The results
-are exactly those of the sort-based RangeNet++ procedure (benchmarks/reference_geometry.py) on the
-same machine (numpy's vectorised arctan2 may differ in the last bit between CPUs).
+Ranges and angles are defined in float32, the precision the points are stored in, as numpy's ufuncs
+compute them (numpy's float32 arctan2); the binning into pixels runs in float64 and the per-pixel scatter
+in numba. The results are exactly those of the sort-based RangeNet++ procedure
+(benchmarks/reference_geometry.py) on the same machine (numpy's arctan2 may differ in the last bit
+between CPUs). project_points and project_pixels reach the same pixels with numpy's arctan2 for only the
+points near a pixel edge (see _bin_away_from_edges).
 """
 
 from __future__ import annotations
@@ -343,17 +345,18 @@ def range_image(points: np.ndarray, pixel_point: np.ndarray, ranges: np.ndarray 
 # The step functions above allocate one array per intermediate (x, y, z, planar, pitch, azimuth, valid,
 # holder range): about 4 MB per 100k-point triplet that the allocator hands back to the kernel after each
 # call, so every call pays ~900 page faults, as much CPU time as the arithmetic. The fused path computes
-# the same values in the same float32 / float64 expressions, in two numba passes around numpy's arctan2
-# (numpy's is kept: its SIMD arctan2 differs from libm's in the last bit for ~40 % of inputs on AVX-512
-# machines, which would move points across bin edges), with the intermediates in per-thread scratch
-# buffers that are reused from call to call, each output and buffer at its own offset within a page.
+# the same pixels in numba passes, with the intermediates in per-thread scratch buffers that are reused
+# from call to call, each output and buffer at its own offset within a page. It bins most points without
+# numpy's arctan2 (see _bin_away_from_edges): where numpy has no SIMD float32 arctan2 (any CPU without
+# AVX-512) it calls libm's scalar atan2f, 3.2 ms per 100k values, and the projection needs two per point.
 
 
 _PAGE = 4096
 _STAGGER = 320  # bytes between the page offsets of the arrays that one loop reads and writes together
 # The page-offset slot of every scratch buffer and output of the fused path, each its own.
 _SLOTS = {name: slot for slot, name in enumerate(
-    ("x", "y", "z", "rho", "holder", "pixel_point", "pixels", "ranges", "rows", "cols", "kept", "pixel_point_out")
+    ("x", "y", "z", "rho", "holder", "pixel_point", "pixels", "ranges", "rows", "cols", "kept", "pixel_point_out",
+     "near_edge")
 )}
 
 
@@ -364,7 +367,7 @@ def _page_offset_array(n: int, dtype: type, slot: int) -> np.ndarray:
     elements of x, y, z, rho, ranges, rows, ... share their low 12 address bits, and the CPU takes
     each load that follows a store to another of them for a possible dependency (4K aliasing): with
     every array at the same offset the fused front ran 1.5x slower (1.55 against 1.0 ms per triplet).
-    Slots 0 to 12 lie at distinct offsets, none within 100 bytes of numpy's usual 16 (_SLOTS uses 0-11)."""
+    Slots 0 to 12 lie at distinct offsets, none within 100 bytes of numpy's usual 16 (_SLOTS uses 0-12)."""
     itemsize = np.dtype(dtype).itemsize
     raw = np.empty(max(n, 1) * itemsize + _PAGE, np.uint8)
     start = (128 + _STAGGER * slot - raw.ctypes.data) % _PAGE
@@ -404,14 +407,104 @@ def _split_and_range(points, x, y, z, rho, ranges):
         ranges[i] = np.sqrt(planar + z[i] * z[i])
 
 
+def _atan_series_coefficients(degree: int) -> tuple[np.float32, ...]:
+    """c_0..c_degree with atan(s) ~ s * sum_k c_k s^(2k) on |s| <= tan(pi/8), fitted at Chebyshev nodes
+    (max error about 1e-11 at degree 5 in float64; in float32 the rounding of the evaluation dominates)."""
+    top = math.tan(math.pi / 8) ** 2
+    nodes = 0.5 * top * (1.0 - np.cos((np.arange(4 * degree) + 0.5) * math.pi / (4 * degree)))
+    s = np.sqrt(nodes)
+    fit = np.polynomial.Polynomial.fit(nodes, np.arctan(s) / s, degree, domain=[0.0, top], window=[0.0, top])
+    return tuple(np.float32(c) for c in fit.convert().coef)
+
+
+_ATAN_COEFFICIENTS = _atan_series_coefficients(5)
+_TAN_PI_8 = np.float32(math.tan(math.pi / 8))
+_PI_4 = np.float32(math.pi / 4)
+_PI_2 = np.float32(math.pi / 2)
+_PI = np.float32(math.pi)
+_ZERO = np.float32(0.0)
+_ONE = np.float32(1.0)
+# How close (radians) to a pixel edge a point's approximate angle may come and still be binned by it. The
+# approximation is off by at most 4e-7 (tests/test_projection.py measures it), numpy's float32 arctan2 by a
+# few float32 ulps of pi (2.4e-7 each; libm's is within one ulp, numpy's AVX-512 one within four), the
+# float32 pixel position by a few roundings (under 1e-6 radians): 1e-5 is over four times the worst case of
+# all of them together, and sends about 1 % of a triplet's points to numpy's arctan2.
+ANGLE_MARGIN = 1e-5
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _approximate_atan2(num, den, c):
+    """atan2(num, den) of two float32 values, in float32 arithmetic, within 4e-7; NaN for (0, 0). An odd
+    polynomial on the octant after reducing the ratio beyond tan(pi/8) by atan(t) = pi/4 + atan((t-1)/(t+1))."""
+    a = abs(num)
+    b = abs(den)
+    small = min(a, b)
+    big = max(a, b)
+    # t = small / big; beyond tan(pi/8), (t - 1) / (t + 1) = (small - big) / (small + big): one division either way
+    reduce = small > _TAN_PI_8 * big
+    s = (small - big if reduce else small) / (small + big if reduce else big)
+    w = s * s
+    p = c[5]
+    p = p * w + c[4]
+    p = p * w + c[3]
+    p = p * w + c[2]
+    p = p * w + c[1]
+    p = p * w + c[0]
+    r = s * p + (_PI_4 if reduce else _ZERO)
+    r = _PI_2 - r if a > b else r
+    r = _PI - r if den < _ZERO else r
+    return math.copysign(r, num)  # atan2's sign of zero too: atan2(-0, -1) = -pi
+
+
+@njit(cache=True, error_model="numpy")
+def _bin_away_from_edges(valid, ranges, x, y, z, rho, height, width, fov_up, row_scale, col_scale, row_margin,
+                         col_margin, c, rows, cols, pixels, near_edge):
+    """_bin_into's rows, cols and pixels from approximate angles, and near_edge: True for the valid points whose
+    approximate row or column position (in pixels, row_scale = height / fov and col_scale = width / 2 pi per
+    radian) lies within row_margin / col_margin of an integer, or is NaN; their rows, cols and pixels are
+    left to be recomputed from numpy's arctan2. All float32, 8 points at a time with AVX2: 0.3 ms for a
+    100k-point triplet, binning included, where numpy's two arctan2 calls took 2.7 ms on an AVX2-only
+    machine; float64 arithmetic took 0.2 ms more.
+
+    Why the others get exactly _bin_into's pixels: numpy's float32 angle and the approximate one are both
+    within 1e-6 radians of the true atan2 of the same float32 z and rho (or x and y); the float32 position
+    computed here is off the exact one by a few float32 roundings of values up to pi radians (under 1e-6
+    radians, whatever the image size), _bin_into's float64 one by 1e-15. So the two positions floor to the
+    same integer whenever this one keeps the margin (ANGLE_MARGIN radians) from every integer, the image's
+    borders and the azimuth's wrap included."""
+    last_row = np.float32(height - 1)
+    last_col = np.float32(width - 1)
+    col_offset = np.float32(0.5 * width)
+    for i in range(x.shape[0]):
+        ok = valid[i] & np.isfinite(ranges[i])
+        v = (fov_up - _approximate_atan2(z[i], rho[i], c)) * row_scale
+        u = _approximate_atan2(x[i], y[i], c) * col_scale + col_offset
+        v_floor = np.floor(v)
+        u_floor = np.floor(u)
+        row_clear = min(v - v_floor, v_floor + _ONE - v) >= row_margin
+        clear = row_clear & (min(u - u_floor, u_floor + _ONE - u) >= col_margin)
+        r = np.int32(min(max(v_floor, _ZERO), last_row)) if ok else np.int32(-1)
+        col = np.int32(min(max(u_floor, _ZERO), last_col)) if ok else np.int32(-1)
+        rows[i] = r
+        cols[i] = col
+        pixels[i] = col * height + r if ok else np.int32(-1)
+        near_edge[i] = ok & ~clear
+
+
+def _approximate_binning_constants(params: ProjectionParams) -> tuple[np.float32, ...]:
+    """fov_up, row_scale, col_scale, row_margin, col_margin of _bin_away_from_edges, in float32."""
+    fov_up = math.radians(params.fov_up_deg)
+    row_scale = params.height / (fov_up - math.radians(params.fov_down_deg))
+    col_scale = 0.5 * params.width / math.pi
+    return tuple(np.float32(value) for value in
+                 (fov_up, row_scale, col_scale, ANGLE_MARGIN * row_scale, ANGLE_MARGIN * col_scale))
+
+
 @njit(cache=True)
-def _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixels, pixel_point,
-                     holder_range, kept):
-    """_bin_angles then _scatter_pixels (same expressions, same ties) into the flat pixel_point and
-    holder_range, and kept, whatever they held. Separate loops: the binning vectorises alone, and one
-    loop doing both ran at a third of the speed. The tables are reset between the two, not before the
-    binning: the binning's 2.5 MB of traffic would push them out of the cache again (5 % on a triplet)."""
-    _bin_into(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols, pixels)
+def _reset_and_scatter(pixels, ranges, pixel_point, holder_range, kept):
+    """_scatter_pixels into the flat pixel_point and holder_range, and kept, whatever they held. The tables are
+    reset here, after the binning, not before it: the binning's 2.5 MB of traffic would push them out of the
+    cache again (5 % on a triplet)."""
     holder_range[:] = np.inf
     pixel_point[:] = EMPTY_POINT
     kept[:] = False
@@ -429,19 +522,30 @@ def _fused_front(
     x, y, z, rho = (_scratch.take(name, n, np.float32) for name in ("x", "y", "z", "rho"))
     ranges = _page_offset_array(n, np.float32, _SLOTS["ranges"])
     _split_and_range(points, x, y, z, rho, ranges)
-    # In place (rho becomes the pitch, x the azimuth): two buffers fewer to bring through the cache.
-    with np.errstate(invalid="ignore", over="ignore"):
-        pitch = np.arctan2(z, rho, out=rho)
-        azimuth = np.arctan2(x, y, out=x)
     height, width = int(params.height), int(params.width)
-    holder_range = _scratch.take("holder", height * width, np.float32)
-    pixel_point = _scratch.take("pixel_point", height * width, np.int32)
-    rows, cols = _page_offset_array(n, np.int32, _SLOTS["rows"]), _page_offset_array(n, np.int32, _SLOTS["cols"])
-    kept = _page_offset_array(n, np.bool_, _SLOTS["kept"])
     fov_up = math.radians(params.fov_up_deg)
     fov = fov_up - math.radians(params.fov_down_deg)
-    _bin_and_scatter(valid, ranges, pitch, azimuth, height, width, fov_up, fov, rows, cols,
-                     _scratch.take("pixels", n, np.int32), pixel_point, holder_range, kept)
+    rows, cols = _page_offset_array(n, np.int32, _SLOTS["rows"]), _page_offset_array(n, np.int32, _SLOTS["cols"])
+    pixels = _scratch.take("pixels", n, np.int32)
+    near_edge = _scratch.take("near_edge", n, np.bool_)
+    _bin_away_from_edges(valid, ranges, x, y, z, rho, height, width, *_approximate_binning_constants(params),
+                         _ATAN_COEFFICIENTS, rows, cols, pixels, near_edge)
+    near = np.flatnonzero(near_edge)
+    if near.size:
+        # Contiguous copies: numpy's arctan2 takes its SIMD loop (where it has one) on them as on a whole
+        # cloud, and that loop gives each element the same value whatever the array's length.
+        with np.errstate(invalid="ignore", over="ignore"):
+            pitch = np.arctan2(z[near], rho[near])
+            azimuth = np.arctan2(x[near], y[near])
+        near_rows, near_cols = _bin_angles(np.ones(near.size, np.bool_), ranges[near], pitch, azimuth, height, width,
+                                           fov_up, fov)
+        rows[near] = near_rows
+        cols[near] = near_cols
+        pixels[near] = near_cols * height + near_rows
+    holder_range = _scratch.take("holder", height * width, np.float32)
+    pixel_point = _scratch.take("pixel_point", height * width, np.int32)
+    kept = _page_offset_array(n, np.bool_, _SLOTS["kept"])
+    _reset_and_scatter(pixels, ranges, pixel_point, holder_range, kept)
     return rows, cols, ranges, kept, pixel_point
 
 
