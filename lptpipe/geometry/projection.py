@@ -425,10 +425,10 @@ _PI = np.float32(math.pi)
 _ZERO = np.float32(0.0)
 _ONE = np.float32(1.0)
 # How close (radians) to a pixel edge a point's approximate angle may come and still be binned by it. The
-# approximation is off by at most 4e-7 (tests/test_projection.py measures it), numpy's float32 arctan2 by a
-# few float32 ulps of pi (2.4e-7 each; libm's is within one ulp, numpy's AVX-512 one within four), the
-# float32 pixel position by a few roundings (under 1e-6 radians): 1e-5 is over four times the worst case of
-# all of them together, and sends about 1 % of a triplet's points to numpy's arctan2.
+# approximation is off by at most 4e-7 (tests/test_projection.py measures it); numpy's float32 arctan2 by a
+# few float32 ulps of pi, 2.4e-7 each (glibc's atan2f within one ulp; numpy's AVX-512 loop, from SVML, within
+# four, numpy PR 19478); the float32 pixel position by a few roundings (under 1e-6 radians). 1e-5 is over
+# four times the worst case of all of them together, and sends about 1 % of a triplet's points to numpy.
 ANGLE_MARGIN = 1e-5
 
 
