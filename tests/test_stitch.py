@@ -234,6 +234,110 @@ def test_params_come_from_the_stage_manifest():
         StitchParams(iou_threshold=1.5)
     with pytest.raises(ConfigError, match="at least 1"):
         StitchParams(min_overlap_points=0)
+    assert params.bridge_missed_triplet is section["bridge_missed_triplet"] is False
+    with pytest.raises(ConfigError, match="true or false"):
+        StitchParams.from_mapping({"bridge_missed_triplet": "yes"})
+
+
+# ----------------------------------------------------------------------------------------------
+# bridge_missed_triplet: a track survives one triplet that misses its object
+
+
+def run_with_misses(scans, missed, params, seed=0):
+    """run_scene, except that the triplets in `missed` label every thing point of theirs as void."""
+    rng = np.random.default_rng(seed)
+    stitcher = TrackStitcher(params)
+    outs = []
+    for k in range(len(scans)):
+        members = triplet_members(scans, k, rng)
+        if k in missed:
+            members = [(s, np.where(inst > 0, 0, sem).astype(np.uint8), np.zeros_like(inst))
+                       for s, sem, inst in members]
+        outs.append(stitcher.push(members))
+    return outs
+
+
+def test_bridging_continues_a_track_through_one_triplet_that_missed_it():
+    scans = [scan((ROAD, 0, 3), (CAR, 1, 4), (PED, 2, 2)) for _ in range(7)]
+    plain = run_with_misses(scans, {3}, StitchParams())
+    bridged = run_with_misses(scans, {3}, StitchParams(bridge_missed_triplet=True))
+    # Without it, triplet 4 shares scans 2 and 3 with triplet 3, which saw nothing there: new tracks.
+    assert [int(o.panoptic[3]) for o in plain] == [4001, 4001, 4001, 0, 4002, 4002, 4002]
+    assert [int(o.panoptic[7]) for o in plain] == [7001, 7001, 7001, 0, 7002, 7002, 7002]
+    # With it, triplet 3 keeps triplet 2's tracks on scan 2, which triplet 4 still holds.
+    assert [int(o.panoptic[3]) for o in bridged] == [4001, 4001, 4001, 0, 4001, 4001, 4001]
+    assert [int(o.panoptic[7]) for o in bridged] == [7001, 7001, 7001, 0, 7001, 7001, 7001]
+    assert [o.new_tracks for o in bridged] == [2, 0, 0, 0, 0, 0, 0]
+    # The missed triplet's own scan is what it saw, bridged or not.
+    np.testing.assert_array_equal(bridged[3].panoptic, plain[3].panoptic)
+    # Two missed triplets in a row share no scan with both sides: a new track, as without bridging.
+    twice = run_with_misses(scans, {3, 4}, StitchParams(bridge_missed_triplet=True))
+    assert [int(o.panoptic[3]) for o in twice] == [4001, 4001, 4001, 0, 0, 4002, 4002]
+
+
+def test_bridging_one_car_while_another_appears_in_the_triplet_that_missed_the_first():
+    # Points 3..6 are car 1 in every scan; points 7..9 are road until scan 3, then car 2.
+    scans = [scan((ROAD, 0, 3), (CAR, 1, 4), (CAR if s >= 3 else ROAD, 2 if s >= 3 else 0, 3)) for s in range(6)]
+    car_1 = np.zeros(10, bool)
+    car_1[3:7] = True
+    rng = np.random.default_rng(0)
+    stitcher = TrackStitcher(StitchParams(bridge_missed_triplet=True))
+    outs = []
+    for k in range(len(scans)):
+        members = triplet_members(scans, k, rng)
+        if k == 3:  # car 1 is missed, car 2 is seen
+            members = [(s, np.where(car_1, ROAD, sem).astype(np.uint8), np.where(car_1, 0, inst))
+                       for s, sem, inst in members]
+        outs.append(stitcher.push(members))
+    assert [int(o.panoptic[3]) for o in outs] == [4001, 4001, 4001, 11000, 4001, 4001]
+    assert [int(o.panoptic[7]) for o in outs] == [11000] * 3 + [4002] * 3
+    assert [o.new_tracks for o in outs] == [1, 0, 0, 1, 0, 0]
+
+
+def test_bridging_takes_back_only_points_the_newer_triplet_left_without_a_track():
+    # Triplet 3 calls the car a pedestrian (a track of its own, 7001): car track 1 is lost, but its points
+    # of scan 2 carry the pedestrian now and are not given back, so triplet 4's car starts a new track.
+    scans = [scan((ROAD, 0, 3), (CAR, 1, 4)) for _ in range(6)]
+    for params in (StitchParams(), StitchParams(bridge_missed_triplet=True)):
+        rng = np.random.default_rng(0)
+        stitcher = TrackStitcher(params)
+        outs = []
+        for k in range(len(scans)):
+            members = triplet_members(scans, k, rng)
+            if k == 3:
+                members = [(s, np.where(inst > 0, PED, sem).astype(np.uint8), inst) for s, sem, inst in members]
+            outs.append(stitcher.push(members))
+        assert [int(o.panoptic[3]) for o in outs] == [4001, 4001, 4001, 7001, 4002, 4002]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_bridging_joins_tracks_broken_by_missed_triplets_and_joins_nothing_else(seed):
+    """Seeded scenes where each triplet misses each object with probability 0.2 (a network that does
+    not find an object in one triplet finds it in none of the triplet's scans)."""
+    scans, _ = synthetic_scene(seed)
+    rng = np.random.default_rng(seed + 10)
+    misses = rng.random((len(scans), 31)) < 0.2  # misses[k, t]: triplet k misses true track t
+    labels_of_true = {}
+    for bridge in (False, True):
+        perm_rng = np.random.default_rng(seed)
+        stitcher = TrackStitcher(StitchParams(bridge_missed_triplet=bridge))
+        true_of_label: dict[int, set[int]] = {}
+        label_of_true: dict[int, set[int]] = {}
+        for k in range(len(scans)):
+            members = []
+            for s, sem, inst in triplet_members(scans, k, perm_rng):
+                missed = misses[k, scans[s][1]] & (scans[s][1] > 0)
+                members.append((s, np.where(missed, 0, sem).astype(np.uint8), np.where(missed, 0, inst)))
+            out = stitcher.push(members)
+            trk = scans[k][1]
+            found = (trk > 0) & (out.instance > 0)
+            for t, label in np.unique(np.stack([trk[found], out.panoptic[found].astype(np.int64)]), axis=1).T.tolist():
+                true_of_label.setdefault(label, set()).add(t)
+                label_of_true.setdefault(t, set()).add(label)
+        assert all(len(v) == 1 for v in true_of_label.values())  # a label never spans two true tracks
+        labels_of_true[bridge] = sum(len(v) for v in label_of_true.values())
+    # Each track breaks at every run of missed triplets without bridging, only at runs of two or more with it.
+    assert labels_of_true[True] < labels_of_true[False] - 10
 
 
 # ----------------------------------------------------------------------------------------------

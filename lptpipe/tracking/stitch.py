@@ -15,6 +15,11 @@ matches nothing starts a new track with a new id (lptpipe/tracking/ids.py: per c
 longest-unseen id is given again once a class runs out). The labels of scan k come from triplet k,
 where it is the current scan.
 
+With bridge_missed_triplet, a track that no instance of triplet k continues is kept on the points of
+scan k-1 that triplet k gave no track, in the stored copy only: triplet k+1 still holds scan k-1, so a
+track whose object the network missed in one whole triplet can continue (its id is not given to a new
+track meanwhile). Two missed triplets in a row share no scan with both sides and end the track.
+
 Thing points are those of classes 1..10 with a local id > 0. A thing point without a local id keeps
 its class with id 0; a local id on a stuff or void point is dropped. The stitcher keeps only the
 global labelling of the scans the next triplet will share with this one, so memory is bounded by one
@@ -44,8 +49,11 @@ class StitchParams:
 
     iou_threshold: float = 0.3
     min_overlap_points: int = 1
+    bridge_missed_triplet: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.bridge_missed_triplet, bool):
+            raise ConfigError(f"stitch.bridge_missed_triplet must be true or false, got {self.bridge_missed_triplet!r}")
         if isinstance(self.iou_threshold, bool) or not isinstance(self.iou_threshold, int | float):
             raise ConfigError(f"stitch.iou_threshold must be a number, got {self.iou_threshold!r}")
         if not 0.0 <= float(self.iou_threshold) < 1.0:
@@ -58,7 +66,7 @@ class StitchParams:
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> StitchParams:
         """From a stage's parameter table; unknown keys are an error, missing ones take the defaults."""
-        known = {"iou_threshold", "min_overlap_points"}
+        known = {"iou_threshold", "min_overlap_points", "bridge_missed_triplet"}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ConfigError(f"stitch: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
@@ -149,9 +157,13 @@ class TrackStitcher:
         else:
             matched = np.zeros(num_local, dtype=np.int64)
 
+        lost = self._lost_tracks(matched, scan_indices) if self.params.bridge_missed_triplet else {}
         track_id = matched % LABEL_DIVISOR
         busy = self._ids.new_busy_mask()
         busy[local_class[matched > 0], track_id[matched > 0]] = True
+        for lost_labels in lost.values():
+            # A lost track may still continue in the next triplet: its id is not given to a new one here.
+            busy[lost_labels // LABEL_DIVISOR, lost_labels % LABEL_DIVISOR] = True
         events: list[IdReused] = []
         # Local indices follow first appearance in the triplet, so new ids do too.
         for a in np.flatnonzero(matched == 0).tolist():
@@ -170,9 +182,11 @@ class TrackStitcher:
         label = label.astype(np.uint16)
 
         keep_from = max(0, len(scan_indices) - (self.num_scans - 1))
-        self._stored = {
-            scan_indices[m]: label[starts[m]:starts[m + 1]].copy() for m in range(keep_from, len(scan_indices))
-        }
+        stored = {scan_indices[m]: label[starts[m]:starts[m + 1]].copy() for m in range(keep_from, len(scan_indices))}
+        for scan, lost_labels in lost.items():
+            if scan in stored:
+                _carry_lost_tracks(stored[scan], self._stored[scan], lost_labels)
+        self._stored = stored
         self._last_scan = current
         self._triplets += 1
 
@@ -203,6 +217,18 @@ class TrackStitcher:
             ids_reused=self._ids_reused,
             ids_used=used,
         )
+
+    def _lost_tracks(self, matched: np.ndarray, scan_indices: list[int]) -> dict[int, np.ndarray]:
+        """Per stored scan that this triplet holds: the global labels of the tracks on it that no instance of
+        this triplet continued (ascending int64)."""
+        continued = matched[matched > 0]
+        lost: dict[int, np.ndarray] = {}
+        for scan in scan_indices:
+            previous = self._stored.get(scan)
+            if previous is not None:
+                tracks = np.unique(_thing_track_labels(previous))
+                lost[scan] = tracks[(tracks > 0) & ~np.isin(tracks, continued)]
+        return lost
 
     def _check_members(
         self, members: Sequence[tuple[int, np.ndarray, np.ndarray]]
@@ -261,6 +287,14 @@ def _index_local_instances(semantic: np.ndarray, instance: np.ndarray, current: 
             f"{int(local_class[local[p]])} and of class {int(semantic[p])}; one local id must have one class"
         )
     return local, local_class
+
+
+def _carry_lost_tracks(stored: np.ndarray, previous: np.ndarray, lost_labels: np.ndarray) -> None:
+    """Puts the lost tracks' labels of `previous` back into `stored` (the same scan's labelling by the newer
+    triplet) where the newer triplet gave the point no track, so that the next triplet, which still holds
+    this scan, can continue them. Only the stored copy changes: the scan's output was written before."""
+    carry = np.isin(_thing_track_labels(previous), lost_labels) & (_thing_track_labels(stored) == 0)
+    stored[carry] = previous[carry]
 
 
 def _thing_track_labels(label: np.ndarray) -> np.ndarray:
