@@ -65,6 +65,11 @@ class ProjectionParams:
                 f"project.fov_up_deg ({self.fov_up_deg}) must be above project.fov_down_deg ({self.fov_down_deg})"
             )
 
+    def radians(self) -> tuple[float, float]:
+        """(fov_up, fov): the top of the field of view and its extent, in radians, as the binning uses them."""
+        fov_up = math.radians(self.fov_up_deg)
+        return fov_up, fov_up - math.radians(self.fov_down_deg)
+
     @classmethod
     def from_mapping(cls, section: Mapping[str, Any]) -> ProjectionParams:
         """From the [project] section of stages.toml (after --set overrides); unknown or missing keys are errors."""
@@ -174,8 +179,7 @@ def _pixel_coordinates(
     params: ProjectionParams,
 ) -> tuple[np.ndarray, np.ndarray]:
     pitch, azimuth = _angles_of(x, y, z, planar_squared)
-    fov_up = math.radians(params.fov_up_deg)
-    fov = fov_up - math.radians(params.fov_down_deg)
+    fov_up, fov = params.radians()
     return _bin_angles(valid, ranges, pitch, azimuth, int(params.height), int(params.width), fov_up, fov)
 
 
@@ -493,8 +497,8 @@ def _bin_away_from_edges(valid, ranges, x, y, z, rho, height, width, fov_up, row
 
 def _approximate_binning_constants(params: ProjectionParams) -> tuple[np.float32, ...]:
     """fov_up, row_scale, col_scale, row_margin, col_margin of _bin_away_from_edges, in float32."""
-    fov_up = math.radians(params.fov_up_deg)
-    row_scale = params.height / (fov_up - math.radians(params.fov_down_deg))
+    fov_up, fov = params.radians()
+    row_scale = params.height / fov
     col_scale = 0.5 * params.width / math.pi
     return tuple(np.float32(value) for value in
                  (fov_up, row_scale, col_scale, ANGLE_MARGIN * row_scale, ANGLE_MARGIN * col_scale))
@@ -523,8 +527,6 @@ def _fused_front(
     ranges = _page_offset_array(n, np.float32, _SLOTS["ranges"])
     _split_and_range(points, x, y, z, rho, ranges)
     height, width = int(params.height), int(params.width)
-    fov_up = math.radians(params.fov_up_deg)
-    fov = fov_up - math.radians(params.fov_down_deg)
     rows, cols = _page_offset_array(n, np.int32, _SLOTS["rows"]), _page_offset_array(n, np.int32, _SLOTS["cols"])
     pixels = _scratch.take("pixels", n, np.int32)
     near_edge = _scratch.take("near_edge", n, np.bool_)
@@ -537,11 +539,12 @@ def _fused_front(
         with np.errstate(invalid="ignore", over="ignore"):
             pitch = np.arctan2(z[near], rho[near])
             azimuth = np.arctan2(x[near], y[near])
-        near_rows, near_cols = _bin_angles(np.ones(near.size, np.bool_), ranges[near], pitch, azimuth, height, width,
-                                           fov_up, fov)
+        near_rows, near_cols, near_pixels = (np.empty(near.size, np.int32) for _ in range(3))
+        _bin_into(np.ones(near.size, np.bool_), ranges[near], pitch, azimuth, height, width, *params.radians(),
+                  near_rows, near_cols, near_pixels)
         rows[near] = near_rows
         cols[near] = near_cols
-        pixels[near] = near_cols * height + near_rows
+        pixels[near] = near_pixels
     holder_range = _scratch.take("holder", height * width, np.float32)
     pixel_point = _scratch.take("pixel_point", height * width, np.int32)
     kept = _page_offset_array(n, np.bool_, _SLOTS["kept"])
