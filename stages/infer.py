@@ -16,7 +16,7 @@ import pyarrow as pa
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import range_image
 from lptpipe.inference.backend import InferenceBackend, TripletInput
-from lptpipe.inference.oracle import OracleBackend
+from lptpipe.inference.oracle import OracleBackend, check_input_size
 from lptpipe.inference.panoptic import PanopticImage
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.stage import Stage, StageContext
@@ -44,7 +44,7 @@ def backend_name(params: Mapping[str, Any]) -> str:
 
 def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> InferenceBackend:
     if backend_name(params) == "oracle":
-        return OracleBackend(seed=int(params["seed"]))
+        return OracleBackend(seed=int(params["seed"]), input_size=check_input_size(params["oracle_input_size"]))
     from lptpipe.inference.model_backend import ModelBackend
 
     return ModelBackend.from_checkpoint(
@@ -60,6 +60,7 @@ def check_params(params: Mapping[str, Any]) -> None:
     batch_size = params["batch_size"]
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ConfigError(f"infer.batch_size must be at least 1, got {batch_size!r}")
+    check_input_size(params["oracle_input_size"])
     if backend == "model":
         from lptpipe.inference.model_backend import parse_device
 

@@ -17,12 +17,8 @@ import lptpipe.inference.model_backend as model_backend
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.inference.backend import TripletInput
-from lptpipe.inference.model_backend import (
-    ModelBackend,
-    compact_instances,
-    prediction_to_native,
-    resolve_checkpoint,
-)
+from lptpipe.inference.model_backend import ModelBackend, prediction_to_native, resolve_checkpoint
+from lptpipe.inference.panoptic import compact_instances
 from lptpipe.model.checkpoint import save_checkpoint
 from lptpipe.model.config import load_model_config
 from lptpipe.model.efficientlpt import PanopticPrediction, build_efficientlpt

@@ -145,6 +145,33 @@ def test_second_run_skips_everything_and_a_parameter_reruns_only_downstream(orac
     assert code == 0 and "6 stage run(s), 6 up to date" in out, out
 
 
+def test_the_oracle_at_the_lite_input_size_reruns_infer_on_and_scores_below_the_native_oracle(
+    oracle_run, mini_root, tmp_path
+):
+    def tracking() -> dict:
+        out = tmp_path / "metrics.json"
+        code, text = cli("eval", "--work", oracle_run, "--split", "mini_val", "--out", out, "--no-progress")
+        assert code == 0, text
+        return json.loads(out.read_text())["tracking"]["all"]
+
+    before = {s: stage_runs(oracle_run, s) for s in VAL}
+    native = tracking()
+    code, out = run_val(mini_root, oracle_run, "--set", "infer.oracle_input_size=[64,1024]")
+    assert code == 0 and "8 stage run(s), 4 up to date" in out, out
+    for scene in VAL:
+        after = stage_runs(oracle_run, scene)
+        assert [s for s in STAGES if after[s] != before[scene][s]] == ["infer", "backproject", "segregate", "stitch"]
+    lite = tracking()
+    # What 64 x 1024 costs a perfect network: small objects and object borders (RESULTS: PAT 0.98 -> 0.87 on
+    # 40-keyframe scenes).
+    assert 0.9 < lite["PQ"] < native["PQ"] and 0.85 < lite["PAT"] < native["PAT"], (lite, native)
+    code, out = run_val(mini_root, oracle_run, "--set", "infer.oracle_input_size=64")
+    assert code == 2 and "infer.oracle_input_size must be [] (the native size) or [height, width]" in out, out
+    code, out = run_val(mini_root, oracle_run)
+    assert code == 0 and "8 stage run(s), 4 up to date" in out, out
+    assert tracking() == native
+
+
 def test_status_shows_done_then_stale_after_a_scan_changes(broken_copy, tmp_path):
     root = broken_copy()
     work = tmp_path / "work"

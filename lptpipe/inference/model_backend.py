@@ -25,7 +25,7 @@ from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.panoptic import PanopticImage
 from lptpipe.model.checkpoint import load_checkpoint
 from lptpipe.model.efficientlpt import EfficientLPT, PanopticPrediction
-from lptpipe.model.preprocess import labels_to_native, prepare_image
+from lptpipe.model.preprocess import panoptic_to_native, prepare_image
 
 DEFAULT_CHECKPOINT = Path(lptpipe.__file__).resolve().parent / "assets" / "efficientlpt-lite.safetensors"
 
@@ -70,39 +70,14 @@ def check_device(device: str, autocast: bool) -> torch.device:
     return parsed
 
 
-def compact_instances(
-    semantic: np.ndarray, instance: np.ndarray, instance_class: np.ndarray, instance_score: np.ndarray
-) -> PanopticImage:
-    """A PanopticImage keeping only the instances that still own a pixel, renumbered 1..K in id order.
-
-    semantic (H, W) challenge classes, instance (H, W) ids 1..N (0 = none), instance_class / instance_score (N,).
-    """
-    present = np.zeros(instance_class.shape[0] + 1, dtype=bool)
-    present[instance.reshape(-1)] = True
-    present[0] = False
-    new_id = np.cumsum(present) * present  # 0 for vanished ids and for 0
-    kept = np.flatnonzero(present[1:])
-    return PanopticImage(
-        semantic=semantic.astype(np.uint8),
-        instance=new_id[instance].astype(np.uint16),
-        instance_class=instance_class[kept].astype(np.uint8),
-        instance_score=instance_score[kept].astype(np.float32),
-    )
-
-
 def prediction_to_native(prediction: PanopticPrediction, image: np.ndarray) -> PanopticImage:
     """The network's prediction (input size) as a PanopticImage at the native size of `image` (5, H, W)."""
-    native_size = tuple(image.shape[1:])
-    semantic = labels_to_native(prediction.semantic.cpu().numpy(), native_size)
-    instance = labels_to_native(prediction.instance.cpu().numpy(), native_size)
-    empty = image[0] < 0
-    semantic[empty] = 0
-    instance[empty] = 0
-    panoptic = compact_instances(
-        semantic,
-        instance,
+    panoptic = panoptic_to_native(
+        prediction.semantic.cpu().numpy(),
+        prediction.instance.cpu().numpy(),
         prediction.instance_class.cpu().numpy(),
         prediction.instance_score.float().cpu().numpy(),
+        occupied=image[0] >= 0,
     )
     panoptic.validate()
     return panoptic

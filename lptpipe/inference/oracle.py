@@ -3,15 +3,21 @@
 It measures what the non-learned parts of the method (projection, KNN back-projection, segregation,
 stitching) lose: everything the network would have to get right is given. Instance ids are renumbered
 at random per triplet (seeded), so nothing downstream can lean on ground-truth ids.
+
+With an input size, the ground truth also makes the round trip a network of that input size makes: shrunk
+as its training labels are (resize_panoptic) and carried back as the model backend carries its prediction
+(panoptic_to_native). That is the ceiling of a perfect network of that size, resolution loss included.
 """
 
 from __future__ import annotations
 
 import zlib
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
+from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.panoptic import PanopticImage
 from lptpipe.taxonomy import LABEL_DIVISOR, load_taxonomy
@@ -59,13 +65,41 @@ def oracle_panoptic(pixel_point: np.ndarray, gt_general: np.ndarray, rng: np.ran
     )
 
 
+def oracle_at_input_size(panoptic: PanopticImage, pixel_point: np.ndarray, input_size: Sequence[int]) -> PanopticImage:
+    """The oracle image of `pixel_point` (H, W) as a perfect network of input_size (h, w) would return it."""
+    # Imported here: the preprocessing module brings torch, which a native-size oracle run does not need.
+    from lptpipe.model.preprocess import panoptic_to_native, resize_panoptic
+
+    semantic, instance = resize_panoptic(panoptic, input_size)
+    return panoptic_to_native(
+        semantic, instance, panoptic.instance_class, panoptic.instance_score, occupied=pixel_point >= 0
+    )
+
+
+def check_input_size(value: Any, name: str = "infer.oracle_input_size") -> tuple[int, int] | None:
+    """[] (None: the native size) or [height, width] of positive ints; a ConfigError naming `name` otherwise."""
+    if isinstance(value, list | tuple) and len(value) == 0:
+        return None
+    if (
+        not isinstance(value, list | tuple)
+        or len(value) != 2
+        or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value)
+    ):
+        raise ConfigError(f"{name} must be [] (the native size) or [height, width] of positive ints, got {value!r}")
+    return int(value[0]), int(value[1])
+
+
 class OracleBackend:
-    """InferenceBackend that rasterises the ground truth, with seeded per-triplet renumbering."""
+    """InferenceBackend that rasterises the ground truth, with seeded per-triplet renumbering.
+
+    input_size: None for the native image; (h, w) for the ceiling of a network of that input size.
+    """
 
     name = "oracle"
 
-    def __init__(self, seed: int = 0) -> None:
+    def __init__(self, seed: int = 0, input_size: Sequence[int] | None = None) -> None:
         self.seed = int(seed)
+        self.input_size = None if input_size is None else check_input_size(list(input_size), "input_size")
 
     def needs_ground_truth(self) -> bool:
         return True
@@ -78,7 +112,10 @@ class OracleBackend:
         for item in batch:
             if item.ground_truth is None:
                 raise ValueError(f"scene {item.scene} triplet {item.triplet}: the oracle backend needs ground truth")
-            out.append(
-                oracle_panoptic(item.pixel_point, item.ground_truth, oracle_rng(self.seed, item.scene, item.triplet))
+            panoptic = oracle_panoptic(
+                item.pixel_point, item.ground_truth, oracle_rng(self.seed, item.scene, item.triplet)
             )
+            if self.input_size is not None:
+                panoptic = oracle_at_input_size(panoptic, item.pixel_point, self.input_size)
+            out.append(panoptic)
         return out

@@ -41,6 +41,26 @@ class PanopticImage:
             raise ValueError("a thing-class pixel has no instance")
 
 
+def compact_instances(
+    semantic: np.ndarray, instance: np.ndarray, instance_class: np.ndarray, instance_score: np.ndarray
+) -> PanopticImage:
+    """A PanopticImage keeping only the instances that still own a pixel, renumbered 1..K in id order.
+
+    semantic (H, W) challenge classes, instance (H, W) ids 1..N (0 = none), instance_class / instance_score (N,).
+    """
+    present = np.zeros(instance_class.shape[0] + 1, dtype=bool)
+    present[instance.reshape(-1)] = True
+    present[0] = False
+    new_id = np.cumsum(present) * present  # 0 for vanished ids and for 0
+    kept = np.flatnonzero(present[1:])
+    return PanopticImage(
+        semantic=semantic.astype(np.uint8),
+        instance=new_id[instance].astype(np.uint16),
+        instance_class=instance_class[kept].astype(np.uint8),
+        instance_score=instance_score[kept].astype(np.float32),
+    )
+
+
 @dataclass(frozen=True)
 class PanopticIds:
     """Panoptic ids over one triplet: 0 = void, 1..K = the instances, K+1.. = the stuff classes.

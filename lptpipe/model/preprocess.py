@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from lptpipe.inference.panoptic import PanopticImage
+from lptpipe.inference.panoptic import PanopticImage, compact_instances
 from lptpipe.model.normalisation import NUM_CHANNELS, Normalisation
 
 
@@ -146,3 +146,27 @@ def resize_panoptic(panoptic: PanopticImage, input_size: Sequence[int]) -> tuple
 def labels_to_native(labels: np.ndarray, native_size: Sequence[int]) -> np.ndarray:
     """(..., h, w) labels at the network input size -> (..., H, W) at the native size (nearest)."""
     return _resize_nearest(labels, native_size, "native_size")
+
+
+def panoptic_to_native(
+    semantic: np.ndarray,
+    instance: np.ndarray,
+    instance_class: np.ndarray,
+    instance_score: np.ndarray,
+    occupied: np.ndarray,
+) -> PanopticImage:
+    """Panoptic labels at the network input size -> a PanopticImage at the native size of `occupied`.
+
+    semantic / instance (h, w), instance_class / instance_score (N,) for ids 1..N; occupied (H, W) bool, the native
+    pixels that hold a point. Nearest growing (labels_to_native); pixels without a point become void, because the
+    network labels every pixel but only those with a point mean anything (KNN back-projection never reads the
+    others); instances left without a pixel are dropped and the rest renumbered 1..K in id order.
+    """
+    occupied = np.asarray(occupied, dtype=bool)
+    if occupied.ndim != 2:
+        raise ValueError(f"occupied must be (H, W), got shape {occupied.shape}")
+    native_semantic = labels_to_native(semantic, occupied.shape)
+    native_instance = labels_to_native(instance, occupied.shape)
+    native_semantic[~occupied] = 0
+    native_instance[~occupied] = 0
+    return compact_instances(native_semantic, native_instance, np.asarray(instance_class), np.asarray(instance_score))
