@@ -67,6 +67,7 @@ def test_overlap_drop_thing_argmax_void_and_stuff_area_filter():
     assert torch.equal(result.instance, grid(["11110022", "11110022", "11110000", "11110000"]))
     assert result.instance_classes.tolist() == [1, 2]
     assert result.instance_scores.tolist() == pytest.approx([0.9, 0.7])
+    assert result.instance_detections.tolist() == [0, 2] and result.overlap_dropped.tolist() == [False, True, False]
     check_invariants(result, 2)
     # The 1-pixel stuff-1 segment survives a threshold of 1; a threshold of 4 also removes stuff-0's 3 pixels.
     assert fusion(min_stuff_area=1)(semantic, *dets).semantic[3, 7].item() == 4
@@ -83,6 +84,8 @@ def test_score_order_compact_ids_and_instances_without_pixels_disappear():
     assert torch.equal(result.instance, grid(["22001111"] * 4))
     assert torch.equal(result.semantic, grid(["22331111"] * 4))
     assert result.instance_classes.tolist() == [1, 2] and result.instance_scores.tolist() == pytest.approx([0.9, 0.5])
+    # The third passed the overlap filter and won no pixel: neither dropped nor an instance.
+    assert result.instance_detections.tolist() == [1, 0] and not result.overlap_dropped.any()
     check_invariants(result, 2)
 
 

@@ -20,7 +20,7 @@ from lptpipe.model.anchor_utils import AnchorGenerator
 from lptpipe.model.box_coder import BoxCoder
 from lptpipe.model.config import ModelConfig
 from lptpipe.model.dense import EfficientLPTDense, efficientlpt_dense
-from lptpipe.model.fusion import PanopticFusion
+from lptpipe.model.fusion import PanopticFusion, PanopticFusionResult
 from lptpipe.model.htc import HybridTaskCascade, build_htc
 from lptpipe.model.matcher import MaxIoUMatcher
 from lptpipe.model.normalisation import Normalisation
@@ -104,16 +104,19 @@ class EfficientLPT(nn.Module):
         self, images: torch.Tensor, targets: Sequence[TrainingTarget] | None = None
     ) -> dict[str, torch.Tensor] | list[PanopticPrediction]:
         self._check_images(images)
+        if self.training:
+            return self._losses(self.dense(images), tuple(images.shape[-2:]), targets)
+        semantic_logits, detections = self.detect(images)
+        return [self._fuse(logits, detection) for logits, detection in zip(semantic_logits, detections, strict=True)]
+
+    def detect(self, images: torch.Tensor) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
+        """What the fusion takes, in evaluation mode: semantic logits (B, T + S, h, w) and per image the
+        cascade's detections (boxes, scores, labels, mask_logits). forward() fuses them; diagnosis reads them."""
+        self._check_images(images)
         image_size = tuple(images.shape[-2:])
         dense = self.dense(images)
-        if self.training:
-            return self._losses(dense, image_size, targets)
         proposals, _ = self.rpn(dense.pyramid, image_size)
-        detections = self.roi_heads(dense.pyramid, proposals, dense.semantic_feature, image_size)
-        return [
-            self._fuse(logits, detection)
-            for logits, detection in zip(dense.semantic_logits, detections, strict=True)
-        ]
+        return dense.semantic_logits, self.roi_heads(dense.pyramid, proposals, dense.semantic_feature, image_size)
 
     def _losses(self, dense, image_size: tuple[int, int], targets: Sequence[TrainingTarget] | None):
         batch = dense.semantic_logits.shape[0]
@@ -138,14 +141,18 @@ class EfficientLPT(nn.Module):
         losses.update(self.roi_heads(dense.pyramid, proposals, dense.semantic_feature, image_size, instances))
         return losses
 
-    def _fuse(self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor]) -> PanopticPrediction:
-        fused = self.fusion(
+    def fuse(self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor]) -> PanopticFusionResult:
+        """The panoptic fusion of one image's semantic logits (T + S, h, w) and detections (from detect())."""
+        return self.fusion(
             semantic_logits.float(),
             detection["boxes"].float(),
             detection["scores"].float(),
             detection["labels"],
             detection["mask_logits"].float(),
         )
+
+    def _fuse(self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor]) -> PanopticPrediction:
+        fused = self.fuse(semantic_logits, detection)
         return PanopticPrediction(
             semantic=fused.semantic,
             instance=fused.instance,

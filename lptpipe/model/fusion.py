@@ -43,7 +43,9 @@ class PanopticFusionResult:
 
     semantic: (H, W) int64 challenge class, 0 = void. instance: (H, W) int64, 1..K on thing pixels, 0 on stuff
     and void. Instance k (1-based) has challenge class instance_classes[k - 1] and score instance_scores[k - 1];
-    instance_ids is 1..K.
+    instance_ids is 1..K. What became of each detection, for diagnosis (benchmarks/thing_recall.py):
+    instance_detections (K,) is the index of the detection instance k came from, overlap_dropped (D,) marks
+    the detections the overlap filter (step 3) removed.
     """
 
     semantic: torch.Tensor
@@ -51,6 +53,8 @@ class PanopticFusionResult:
     instance_ids: torch.Tensor
     instance_classes: torch.Tensor
     instance_scores: torch.Tensor
+    instance_detections: torch.Tensor
+    overlap_dropped: torch.Tensor
 
 
 def box_pixel_range(box: torch.Tensor, image_size: Sequence[int]) -> tuple[int, int, int, int]:
@@ -160,6 +164,7 @@ class PanopticFusion(nn.Module):
         candidates = torch.nonzero(scores >= self.score_thresh).flatten()
         candidates = candidates[torch.sort(scores[candidates], descending=True, stable=True).indices]
         occupied = torch.zeros(image_size, dtype=torch.bool, device=device)
+        overlap_dropped = torch.zeros(boxes.shape[0], dtype=torch.bool, device=device)
         kept, kept_fl, kept_ranges = [], [], []
         for index in candidates.tolist():
             pixel_range = box_pixel_range(boxes[index], image_size)
@@ -169,6 +174,7 @@ class PanopticFusion(nn.Module):
             area = int(mask.sum())
             region = occupied[row0:row1, col0:col1]
             if area > 0 and int((region & mask).sum()) / area > self.overlap_thresh:
+                overlap_dropped[index] = True
                 continue
             region |= mask
             ml_a = ML_A_SCALE * pasted
@@ -227,4 +233,6 @@ class PanopticFusion(nn.Module):
             instance_ids=torch.arange(1, instance_classes.shape[0] + 1, dtype=torch.int64, device=device),
             instance_classes=instance_classes,
             instance_scores=instance_scores,
+            instance_detections=kept_tensor,
+            overlap_dropped=overlap_dropped,
         )

@@ -1,0 +1,79 @@
+"""Where a checkpoint loses thing instances: detection, score, the fusion's overlap filter, its mask.
+
+Each keyframe's triplet is built as training builds it (lptpipe.model.sample.triplet_sample, the [project]
+defaults), the ground truth shrunk to the network's input size as its training targets are, and the network's
+detections and fusion are read apart (EfficientLPT.detect / fuse); lptpipe.model.thing_recall says what each
+column counts.
+
+    python benchmarks/thing_recall.py --data D [--version v1.0-mini] [--split mini_val] [--checkpoint C]
+        [--every 4] [--min-pixels 8] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from lptpipe.data.nuscenes import NuScenesReader
+from lptpipe.geometry.projection import ProjectionParams
+from lptpipe.inference.model_backend import resolve_checkpoint
+from lptpipe.model.checkpoint import load_checkpoint
+from lptpipe.model.preprocess import prepare_image, resize_panoptic
+from lptpipe.model.sample import triplet_sample
+from lptpipe.model.thing_recall import COUNTS, ThingRecall
+from lptpipe.pipeline.params import load_stage_defaults
+from lptpipe.taxonomy import load_taxonomy
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--version", default="v1.0-mini")
+    parser.add_argument("--split", default="mini_val")
+    parser.add_argument("--checkpoint", default=None, help="default: the shipped model")
+    parser.add_argument("--every", type=int, default=1, help="every n-th keyframe of each scene")
+    parser.add_argument("--min-pixels", type=int, default=8, help="instances smaller at the input size are skipped")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    checkpoint = resolve_checkpoint(args.checkpoint)
+    model = load_checkpoint(checkpoint, device="cpu").eval()
+    reader = NuScenesReader(args.data, args.version)
+    projection = ProjectionParams.from_mapping(load_stage_defaults()["project"])
+    recall = ThingRecall(min_pixels=args.min_pixels, mask_thresh=model.fusion.mask_thresh)
+    triplets = 0
+    for name in reader.split_scene_names(args.split):
+        scene = reader.scene(name)
+        for t in range(0, len(scene.keyframes), args.every):
+            image, panoptic = triplet_sample(scene, t, projection)
+            semantic, instance = resize_panoptic(panoptic, model.input_size)
+            batch = prepare_image(image, model.normalisation, model.input_size)[None]
+            with torch.no_grad():
+                logits, detections = model.detect(batch)
+                recall.add(semantic, instance, detections[0], model.fuse(logits[0], detections[0]))
+            triplets += 1
+    result = recall.compute()
+    names = load_taxonomy().challenge_names
+    print(f"{checkpoint.name} on {args.version} {args.split}: {triplets} triplets, input "
+          f"{model.input_size[0]} x {model.input_size[1]}, instances of >= {args.min_pixels} px")
+    print(f"{'class':<22}" + "".join(f"{c:>11}" for c in COUNTS) + f"{'mask_iou':>10}")
+    total = dict.fromkeys(COUNTS, 0)
+    for cls, row in result.items():
+        for c in COUNTS:
+            total[c] += row[c]
+        iou = "-" if math.isnan(row["mask_iou"]) else f"{row['mask_iou']:.2f}"
+        print(f"{names[cls]:<22}" + "".join(f"{row[c]:>11}" for c in COUNTS) + f"{iou:>10}")
+    print(f"{'all':<22}" + "".join(f"{total[c]:>11}" for c in COUNTS))
+    if args.json is not None:
+        classes = {names[c]: row for c, row in result.items()}
+        record = {"checkpoint": str(checkpoint), "triplets": triplets, "classes": classes}
+        args.json.write_text(json.dumps(record, indent=2, allow_nan=True) + "\n")
+
+
+if __name__ == "__main__":
+    main()

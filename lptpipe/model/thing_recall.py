@@ -1,0 +1,123 @@
+"""Where a network loses thing instances, at its input size: detection, score, overlap filter, mask or fusion.
+
+For every ground-truth thing instance with at least min_pixels labelled pixels at the input size (the training
+targets' resize_panoptic labels), per challenge class:
+- boxed: a detection of its class overlaps its box (the box around its pixels) with IoU > 0.5, at any score;
+- confident: such a detection scores >= 0.5;
+- dropped: the best-overlapping such detection was removed by the fusion's overlap filter;
+- unplaced: it passed the filter but won no pixel in the fusion's argmax;
+- found: a panoptic segment of its class covers it with IoU > 0.5, counted on labelled pixels only (the others
+  hold no point, so nothing downstream ever reads them);
+- mask_iou: the median IoU of the best-overlapping detection's own mask (sigmoid > mask_thresh inside its box)
+  with the instance, over the boxed instances, on labelled pixels.
+Each image is added with ThingRecall.add and the figures read with compute, as the devkit's evaluators do.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import torch
+
+from lptpipe.model.fusion import PanopticFusionResult, box_pixel_range, paste_mask_logits
+
+COUNTS = ("instances", "boxed", "confident", "dropped", "unplaced", "found")
+MATCH_IOU = 0.5
+CONFIDENT_SCORE = 0.5
+
+
+def box_iou_one_to_many(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """IoU of one [x1, y1, x2, y2] box with each row of boxes (N, 4)."""
+    x1 = np.maximum(box[0], boxes[:, 0])
+    y1 = np.maximum(box[1], boxes[:, 1])
+    x2 = np.minimum(box[2], boxes[:, 2])
+    y2 = np.minimum(box[3], boxes[:, 3])
+    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
+    area = (box[2] - box[0]) * (box[3] - box[1])
+    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    return inter / np.maximum(area + areas - inter, 1e-9)
+
+
+def detection_mask(
+    mask_logits: torch.Tensor, box: torch.Tensor, image_size: tuple[int, int], mask_thresh: float
+) -> np.ndarray:
+    """(H, W) bool: a detection's mask pasted into its box as the fusion pastes it, thresholded."""
+    pixel_range = box_pixel_range(box, image_size)
+    row0, row1, col0, col1 = pixel_range
+    mask = np.zeros(image_size, dtype=bool)
+    pasted = paste_mask_logits(mask_logits.float(), box.float(), pixel_range)
+    mask[row0:row1, col0:col1] = (torch.sigmoid(pasted) > mask_thresh).cpu().numpy()
+    return mask
+
+
+class ThingRecall:
+    """Per-class account of the ground-truth thing instances (module docstring)."""
+
+    def __init__(self, min_pixels: int = 8, mask_thresh: float = 0.5) -> None:
+        self.min_pixels = int(min_pixels)
+        self.mask_thresh = float(mask_thresh)
+        self.counts: dict[int, dict[str, int]] = defaultdict(lambda: dict.fromkeys(COUNTS, 0))
+        self.mask_ious: dict[int, list[float]] = defaultdict(list)
+
+    def add(
+        self,
+        semantic: np.ndarray,
+        instance: np.ndarray,
+        detection: dict[str, torch.Tensor],
+        fused: PanopticFusionResult,
+    ) -> None:
+        """One image: its ground truth at the input size (challenge classes, instance ids, both (h, w)), the
+        network's detections (EfficientLPT.detect) and their fusion (EfficientLPT.fuse)."""
+        semantic = np.asarray(semantic)
+        instance = np.asarray(instance)
+        image_size = (int(semantic.shape[0]), int(semantic.shape[1]))
+        labelled = semantic > 0
+        boxes = detection["boxes"].float().cpu().numpy().reshape(-1, 4)
+        scores = detection["scores"].float().cpu().numpy()
+        classes = detection["labels"].cpu().numpy() + 1
+        dropped = fused.overlap_dropped.cpu().numpy()
+        placed = set(fused.instance_detections.cpu().tolist())
+        segments = fused.instance.cpu().numpy()
+        segment_class = np.concatenate([[0], fused.instance_classes.cpu().numpy()])
+        for k in np.unique(instance[instance > 0]):
+            pixels = instance == k
+            if pixels.sum() < self.min_pixels:
+                continue
+            cls = int(np.bincount(semantic[pixels]).argmax())
+            counts = self.counts[cls]
+            counts["instances"] += 1
+            rows, cols = np.nonzero(pixels)
+            gt_box = np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], dtype=np.float64)
+            same = np.flatnonzero(classes == cls)
+            ious = box_iou_one_to_many(gt_box, boxes[same]) if len(same) else np.zeros(0)
+            if len(same) and ious.max() > MATCH_IOU:
+                counts["boxed"] += 1
+                counts["confident"] += bool(((ious > MATCH_IOU) & (scores[same] >= CONFIDENT_SCORE)).any())
+                best = int(same[ious.argmax()])
+                if dropped[best]:
+                    counts["dropped"] += 1
+                elif best not in placed:
+                    counts["unplaced"] += 1
+                own = detection_mask(detection["mask_logits"][best], detection["boxes"][best], image_size,
+                                     self.mask_thresh) & labelled
+                self.mask_ious[cls].append(float((own & pixels).sum() / (own | pixels).sum()))
+            counts["found"] += self._found(pixels, cls, segments, segment_class, labelled)
+
+    @staticmethod
+    def _found(pixels, cls, segments, segment_class, labelled) -> bool:
+        for segment in np.unique(segments[pixels]):
+            if segment == 0 or segment_class[segment] != cls:
+                continue
+            predicted = (segments == segment) & labelled
+            if (predicted & pixels).sum() / (predicted | pixels).sum() > MATCH_IOU:
+                return True
+        return False
+
+    def compute(self) -> dict[int, dict[str, float]]:
+        """Per challenge class: the counts of COUNTS and mask_iou (the median, NaN where nothing was boxed)."""
+        out = {}
+        for cls in sorted(self.counts):
+            ious = self.mask_ious.get(cls, [])
+            out[cls] = {**self.counts[cls], "mask_iou": float(np.median(ious)) if ious else float("nan")}
+        return out

@@ -1,0 +1,78 @@
+"""ThingRecall's account of where ground-truth things are lost, on a hand-made image and the real fusion."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from lptpipe.model.fusion import PanopticFusion
+from lptpipe.model.thing_recall import ThingRecall
+
+H, W = 8, 16
+CAR, MOTORCYCLE, PEDESTRIAN, CONE, BARRIER, DRIVEABLE = 4, 6, 7, 8, 1, 11
+
+
+def scene() -> tuple[np.ndarray, np.ndarray]:
+    semantic = np.full((H, W), DRIVEABLE, dtype=np.int64)
+    instance = np.zeros((H, W), dtype=np.int64)
+    for k, (cls, rows, cols) in enumerate(
+        [
+            (CAR, slice(0, 4), slice(0, 4)),
+            (PEDESTRIAN, slice(0, 4), slice(4, 6)),
+            (CONE, slice(4, 8), slice(8, 11)),
+            (MOTORCYCLE, slice(4, 8), slice(12, 14)),
+            (BARRIER, slice(6, 7), slice(0, 2)),  # 2 px: under min_pixels
+        ],
+        start=1,
+    ):
+        semantic[rows, cols] = cls
+        instance[rows, cols] = k
+    # Rows 1 and 3 of the car hold no point (unlabelled): a segment over its whole box has IoU 8 / 16 with it on
+    # all pixels, 1 on the labelled ones, which are the only ones a point reads.
+    semantic[1:4:2, 0:4], instance[1:4:2, 0:4] = 0, 0
+    return semantic, instance
+
+
+def detections() -> dict[str, torch.Tensor]:
+    # (box, challenge class, score, mask logit): the car; a false truck beside it; the pedestrian, which the
+    # truck covers (dropped by the overlap filter); the motorcycle with an empty mask (kept, wins nothing).
+    rows = [
+        ([0, 0, 4, 4], CAR, 0.9, 2.0),
+        ([4, 0, 8, 4], 10, 0.8, 2.0),
+        ([4, 0, 6, 4], PEDESTRIAN, 0.6, 2.0),
+        ([12, 4, 14, 8], MOTORCYCLE, 0.3, -3.0),
+    ]
+    return {
+        "boxes": torch.tensor([r[0] for r in rows], dtype=torch.float32),
+        "labels": torch.tensor([r[1] - 1 for r in rows]),
+        "scores": torch.tensor([r[2] for r in rows]),
+        "mask_logits": torch.stack([torch.full((14, 14), r[3]) for r in rows]),
+    }
+
+
+def test_each_instance_is_counted_where_it_was_lost():
+    semantic, instance = scene()
+    logits = torch.zeros(16, H, W)
+    logits[DRIVEABLE - 1] = 1.0
+    det = detections()
+    fused = PanopticFusion(min_stuff_area=1, reference_size=None)(
+        logits, det["boxes"], det["scores"], det["labels"], det["mask_logits"]
+    )
+    assert fused.overlap_dropped.tolist() == [False, False, True, False]
+    recall = ThingRecall(min_pixels=8)
+    recall.add(semantic, instance, det, fused)
+    result = recall.compute()
+    assert sorted(result) == [CAR, MOTORCYCLE, PEDESTRIAN, CONE]  # the 2-px barrier is not counted
+    row = {cls: [result[cls][c] for c in ("instances", "boxed", "confident", "dropped", "unplaced", "found")]
+           for cls in result}
+    assert row[CAR] == [1, 1, 1, 0, 0, 1]  # found: IoU over labelled pixels
+    assert row[PEDESTRIAN] == [1, 1, 1, 1, 0, 0]
+    assert row[MOTORCYCLE] == [1, 1, 0, 0, 1, 0]
+    assert row[CONE] == [1, 0, 0, 0, 0, 0]
+    assert result[CAR]["mask_iou"] == 1.0 and result[PEDESTRIAN]["mask_iou"] == 1.0
+    assert result[MOTORCYCLE]["mask_iou"] == 0.0 and math.isnan(result[CONE]["mask_iou"])
+    # A second image adds to the counts.
+    recall.add(semantic, instance, det, fused)
+    assert recall.compute()[PEDESTRIAN]["dropped"] == 2
