@@ -45,10 +45,13 @@ def backend_name(params: Mapping[str, Any]) -> str:
 def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> InferenceBackend:
     if backend_name(params) == "oracle":
         return OracleBackend(seed=int(params["seed"]), input_size=check_input_size(params["oracle_input_size"]))
-    from lptpipe.inference.model_backend import ModelBackend
+    from lptpipe.inference.model_backend import ModelBackend, fusion_overrides
 
     return ModelBackend.from_checkpoint(
-        resources.checkpoint, device=str(params["device"]), autocast=bool(params["autocast"])
+        resources.checkpoint,
+        device=str(params["device"]),
+        autocast=bool(params["autocast"]),
+        fusion=fusion_overrides(params),
     )
 
 
@@ -62,9 +65,10 @@ def check_params(params: Mapping[str, Any]) -> None:
         raise ConfigError(f"infer.batch_size must be at least 1, got {batch_size!r}")
     check_input_size(params["oracle_input_size"])
     if backend == "model":
-        from lptpipe.inference.model_backend import parse_device
+        from lptpipe.inference.model_backend import fusion_overrides, parse_device
 
         parse_device(str(params["device"]), bool(params["autocast"]))
+        fusion_overrides(params)
 
 
 def inputs(scene: str, params: Mapping[str, Any], resources: PipelineResources) -> list[Path]:

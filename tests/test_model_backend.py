@@ -208,3 +208,23 @@ def test_model_backend_through_the_pipeline(mini_root: Path, samples, checkpoint
     }
     assert (first / SCENE / "infer.parquet").read_bytes() != before
     check_infer_output(first, samples)
+    # A fusion constant of this run only: infer and the stages after it rerun.
+    looser = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=(SCENE,), checkpoint=str(checkpoint),
+                         overrides=("infer.backend=model", "infer.fusion_overlap_thresh=1"))
+    rerun = execute(first, looser, show_progress=False)
+    assert rerun.ok and rerun.scene(SCENE).statuses()["infer"] == "ran"
+    assert rerun.scene(SCENE).statuses()["project"] == "skipped"
+    check_infer_output(first, samples)
+
+
+def test_fusion_constants_can_be_replaced_for_a_run(samples, checkpoint: Path) -> None:
+    batch = triplet_inputs(samples, [1, 4])
+    default = ModelBackend.from_checkpoint(str(checkpoint))
+    loose = ModelBackend.from_checkpoint(str(checkpoint), fusion={"overlap_thresh": 1.0})
+    strict = ModelBackend.from_checkpoint(str(checkpoint), fusion={"score_thresh": 1.0})
+    assert default.model.fusion.overlap_thresh == 0.1 and loose.model.fusion.overlap_thresh == 1.0
+    counts = {name: sum(p.num_instances for p in backend.infer(batch))
+              for name, backend in [("default", default), ("loose", loose), ("strict", strict)]}
+    # A random network's overlapping masks: the overlap filter drops most of them, 1.0 drops none that wins a pixel;
+    # no score reaches 1.0.
+    assert counts["loose"] > counts["default"] > 0 and counts["strict"] == 0, counts

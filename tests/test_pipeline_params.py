@@ -77,6 +77,14 @@ def test_nested_tables_and_non_scalar_defaults(tmp_path):
     params = apply_overrides(load_stage_defaults(path), ["model.layers=[1, 2, 5]", "model.scales=1,2"])
     assert params["model"]["layers"] == [1, 2, 5] and params["model"]["scales"] == [1.0, 2.0]
     assert apply_overrides(load_stage_defaults(path), ["model.layers=[]"])["model"]["layers"] == []
+    # An empty default takes ints and floats, each as it reads; the stage's check says which it wants.
+    path.write_text("[model]\nsize = []\n")
+    assert apply_overrides(load_stage_defaults(path), ["model.size=[64, 0.3]"])["model"]["size"] == [64, 0.3]
+    assert type(apply_overrides(load_stage_defaults(path), ["model.size=64"])["model"]["size"][0]) is int
+    with pytest.raises(ConfigError, match=r"model\.size='wide': expected a list of numbers such as \[0\.3\]"):
+        apply_overrides(load_stage_defaults(path), ["model.size=wide"])
+    path.write_text('[model]\nlayers = [1, 2]\nscales = [0.5]\nnames = ["a"]\n'
+                    '[model.head]\nwidth = 8\nname = "x = y"\n')
     with pytest.raises(ConfigError, match=r"model\.layers='\[1, 2\.5\]': expected a list of ints"):
         apply_overrides(load_stage_defaults(path), ["model.layers=[1, 2.5]"])
     with pytest.raises(ConfigError, match="a list parameter cannot be set from the command line"):
@@ -124,6 +132,11 @@ def test_the_default_parameters_pass_every_stage_check():
         ("backproject.sigma=0", "backproject.sigma must be a positive number, got 0.0"),
         ("stitch.iou_threshold=1", "stitch.iou_threshold must lie in [0, 1), got 1.0"),
         ("stitch.min_overlap_points=0", "stitch.min_overlap_points must be at least 1, got 0"),
+        ("infer.fusion_overlap_thresh=1.5", "infer.fusion_overlap_thresh must be [] (the checkpoint's) or one value "
+                                            "in [0, 1], got [1.5]"),
+        ("infer.fusion_score_thresh=[0.1,0.2]", "infer.fusion_score_thresh must be [] (the checkpoint's) or one value"),
+        ("infer.oracle_input_size=[64,1024.5]", "infer.oracle_input_size must be [] (the native size) or [height, "
+                                                "width] of positive ints, got [64, 1024.5]"),
     ],
 )
 def test_each_stage_checks_its_parameters_before_any_scene_runs(override, message):

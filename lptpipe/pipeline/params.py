@@ -96,18 +96,26 @@ def parse_value(raw: str, default: Any, name: str) -> Any:
 
 
 def _parse_number_list(raw: str, default: list | tuple, name: str) -> list:
-    """'[3840, 5280]' (or '3840,5280', or '[]') -> a list of the default's number type (int if it is empty)."""
+    """'[3840, 5280]' (or '3840,5280', or '[]') -> a list of the default's number type; where the default is
+    empty, each item an int if it reads as one and a float otherwise (the stage's check says what it takes)."""
     body = raw.strip()
     if body.startswith("[") and body.endswith("]"):
         body = body[1:-1]
     items = [item.strip() for item in body.split(",")] if body.strip() else []
     kind = float if any(isinstance(v, float) for v in default) else int
     try:
-        values = [kind(item) for item in items]
+        values = [kind(item) if default or _is_int(item) else float(item) for item in items]
     except ValueError:
-        raise ConfigError(
-            f"{name}={raw!r}: expected a list of {kind.__name__}s such as {list(default) or [1, 2]}"
-        ) from None
+        what = f"{kind.__name__}s such as {list(default)}" if default else "numbers such as [0.3] or [64, 1024]"
+        raise ConfigError(f"{name}={raw!r}: expected a list of {what}") from None
     if not all(math.isfinite(v) for v in values):
         raise ConfigError(f"{name}={raw!r}: expected finite numbers")
     return values
+
+
+def _is_int(text: str) -> bool:
+    try:
+        int(text, 10)
+    except ValueError:
+        return False
+    return True
