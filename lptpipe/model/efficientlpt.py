@@ -103,8 +103,8 @@ class EfficientLPT(nn.Module):
     def forward(
         self, images: torch.Tensor, targets: Sequence[TrainingTarget] | None = None
     ) -> dict[str, torch.Tensor] | list[PanopticPrediction]:
-        self._check_images(images)
         if self.training:
+            self._check_images(images)
             return self._losses(self.dense(images), tuple(images.shape[-2:]), targets)
         semantic_logits, detections = self.detect(images)
         return [self._fuse(logits, detection) for logits, detection in zip(semantic_logits, detections, strict=True)]
