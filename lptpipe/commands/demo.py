@@ -23,6 +23,14 @@ def demo(
         int, typer.Option("--seed", help="Seed of the synthetic dataset (the shipped model never saw 0).")
     ] = 0,
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Scenes processed in parallel.")] = 2,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Override a stage parameter as `lptpipe run` does, e.g. --set infer.fusion_overlap_thresh=0.3 "
+            "(repeatable); the stages it changes rerun.",
+        ),
+    ] = None,
 ) -> None:
     """Make the synthetic mini dataset if it is missing, run the pipeline on mini_val, write and validate
     the challenge submission, and print the metrics (the official devkit's numbers, computed by lptpipe).
@@ -31,6 +39,7 @@ def demo(
     Parquet intermediates and manifests), results/ (the submission) and metrics.json. Running it again
     reuses what is there and redoes only what changed.
     """
+    import dataclasses
     import json
 
     from lptpipe.data.nuscenes import NuScenesReader
@@ -42,6 +51,15 @@ def demo(
 
     data, work, results = directory / "data", directory / "work", directory / "results"
     version, split = "v1.0-mini", "mini_val"
+    settings = RunSettings(
+        dataroot=str(data.resolve()),
+        version=version,
+        scenes=(),
+        overrides=(*(set_ or []), f"infer.backend={backend}"),
+        checkpoint=str(checkpoint.resolve()) if checkpoint else None,
+        jobs=jobs,
+    )
+    settings.checked_params()  # a bad --set stops the demo before any data is made or anything recorded
     if (data / version).is_dir():
         typer.echo(f"dataset: reusing {data}", err=True)
     else:
@@ -51,15 +69,7 @@ def demo(
         make_dataset(data, version=version, seed=seed, keyframes=keyframes)
     reader = NuScenesReader(data, version)
     scenes = reader.split_scene_names(split)
-    settings = RunSettings(
-        dataroot=str(data.resolve()),
-        version=version,
-        scenes=tuple(scenes),
-        overrides=(f"infer.backend={backend}",),
-        checkpoint=str(checkpoint.resolve()) if checkpoint else None,
-        jobs=jobs,
-    )
-    settings.checked_params()
+    settings = dataclasses.replace(settings, scenes=tuple(scenes))
     record_settings(work, settings)
     result = execute(work, settings, scenes=scenes)
     typer.echo(result.summary(), err=True)

@@ -1,0 +1,63 @@
+"""`lptpipe demo`, the README's main command: data, pipeline, submission and metrics from nothing."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import MINI_FIXTURE, cli
+
+from lptpipe.inference.model_backend import DEFAULT_CHECKPOINT
+
+
+def _demo(directory, *args):
+    return cli("demo", "--dir", directory, "--jobs", 1, *args)
+
+
+def test_demo_makes_the_data_runs_submits_scores_and_reruns_only_what_a_set_changes(tmp_path):
+    demo = tmp_path / "demo"
+    code, out = _demo(demo, "--backend", "oracle", "--keyframes", 3)
+    assert code == 0, out
+    assert "making a synthetic v1.0-mini dataset" in out
+    assert (demo / "data" / "v1.0-mini" / "scene.json").is_file()
+    assert "2 scene(s): 12 stage run(s), 0 up to date" in out
+    assert "is valid (6 keyframes)" in out
+    submission = json.loads((demo / "results" / "mini_val" / "submission.json").read_text())
+    assert submission["meta"]["use_lidar"] is True
+    assert len(list((demo / "results" / "panoptic" / "mini_val").glob("*_panoptic.npz"))) == 6
+    first = json.loads((demo / "metrics.json").read_text())
+    assert first["tracking"]["all"]["PAT"] > 0.9  # the oracle: the ceiling of the non-learned parts
+    assert "PAT" in out
+
+    # Again: the dataset and every stage are reused.
+    code, out = _demo(demo, "--backend", "oracle")
+    assert code == 0, out
+    assert "dataset: reusing" in out and "12 up to date" in out
+    assert json.loads((demo / "metrics.json").read_text()) == first
+
+    # A --set reruns the stages it changes and those after them, nothing before.
+    code, out = _demo(demo, "--backend", "oracle", "--set", "backproject.k=1")
+    assert code == 0, out
+    assert "2 scene(s): 6 stage run(s), 6 up to date" in out
+    assert json.loads((demo / "metrics.json").read_text()) != first
+
+
+def test_a_bad_set_stops_the_demo_before_any_data_is_made(tmp_path):
+    demo = tmp_path / "demo"
+    code, out = _demo(demo, "--backend", "oracle", "--set", "backproject.window=4")
+    assert code == 2
+    assert "backproject.window" in out
+    assert not demo.exists()
+
+
+@pytest.mark.slow
+def test_demo_with_the_shipped_model_prints_its_recorded_metrics(tmp_path):
+    record = json.loads(DEFAULT_CHECKPOINT.with_suffix(".check.json").read_text())
+    assert record["dataset"] == {**MINI_FIXTURE, "split": "mini_val"}
+    demo = tmp_path / "demo"
+    code, out = _demo(demo, "--keyframes", MINI_FIXTURE["keyframes"], "--seed", MINI_FIXTURE["seed"])
+    assert code == 0, out
+    metrics = json.loads((demo / "metrics.json").read_text())["tracking"]["all"]
+    for key, value in record["tracking"].items():
+        assert metrics[key] == pytest.approx(value, abs=0.01), key
+    assert f"PAT {100 * metrics['PAT']:.2f}" in out
