@@ -42,10 +42,35 @@ def backend_name(params: Mapping[str, Any]) -> str:
     return backend
 
 
+# The fusion constants a run may change without retraining (the fusion has no weights): the two whose values in
+# EfficientLPT are not known (docs/architecture.md section 8); the checkpoints carry EfficientLPS's 0.0 and 0.1.
+FUSION_OVERRIDES = ("score_thresh", "overlap_thresh")
+
+
+def fusion_overrides(params: Mapping[str, Any]) -> dict[str, float]:
+    """infer.fusion_<name> = [] (the checkpoint's) or [value in [0, 1]] for each of FUSION_OVERRIDES."""
+    out = {}
+    for name in FUSION_OVERRIDES:
+        key = f"fusion_{name}"
+        value = params[key]
+        if isinstance(value, list | tuple) and len(value) == 0:
+            continue
+        if (
+            not isinstance(value, list | tuple)
+            or len(value) != 1
+            or isinstance(value[0], bool)
+            or not isinstance(value[0], int | float)
+            or not 0.0 <= value[0] <= 1.0
+        ):
+            raise ConfigError(f"infer.{key} must be [] (the checkpoint's) or one value in [0, 1], got {value!r}")
+        out[name] = float(value[0])
+    return out
+
+
 def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> InferenceBackend:
     if backend_name(params) == "oracle":
         return OracleBackend(seed=int(params["seed"]), input_size=check_input_size(params["oracle_input_size"]))
-    from lptpipe.inference.model_backend import ModelBackend, fusion_overrides
+    from lptpipe.inference.model_backend import ModelBackend
 
     return ModelBackend.from_checkpoint(
         resources.checkpoint,
@@ -64,11 +89,11 @@ def check_params(params: Mapping[str, Any]) -> None:
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ConfigError(f"infer.batch_size must be at least 1, got {batch_size!r}")
     check_input_size(params["oracle_input_size"])
+    fusion_overrides(params)  # the oracle ignores them, but a value out of range is wrong on any backend
     if backend == "model":
-        from lptpipe.inference.model_backend import fusion_overrides, parse_device
+        from lptpipe.inference.model_backend import parse_device
 
         parse_device(str(params["device"]), bool(params["autocast"]))
-        fusion_overrides(params)
 
 
 def inputs(scene: str, params: Mapping[str, Any], resources: PipelineResources) -> list[Path]:

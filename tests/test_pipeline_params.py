@@ -146,6 +146,15 @@ def test_each_stage_checks_its_parameters_before_any_scene_runs(override, messag
     assert message in str(raised.value)
 
 
+def test_a_fusion_constant_out_of_range_is_refused_on_the_oracle_backend_too():
+    # The oracle ignores the fusion, but [2] is wrong whatever runs, and a run that later switches to the
+    # model backend must not find a bad value recorded.
+    params = apply_overrides(load_stage_defaults(), ["infer.backend=oracle", "infer.fusion_overlap_thresh=2"])
+    with pytest.raises(ConfigError, match=r"infer.fusion_overlap_thresh must be \[\] .* got \[2\]"):
+        check_stage_params(STAGES, params)
+    check_stage_params(STAGES, apply_overrides(load_stage_defaults(), ["infer.backend=oracle"]))
+
+
 def test_the_up_front_check_asks_what_the_settings_say_not_what_this_machine_has():
     # device and autocast belong to the network: an oracle run may carry anything there
     check_stage_params(STAGES, apply_overrides(load_stage_defaults(), ["infer.backend=oracle", "infer.device=tpu"]))

@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -63,31 +62,6 @@ def parse_device(device: str, autocast: bool) -> torch.device:
     return parsed
 
 
-# The fusion constants a run may change without retraining (the fusion has no weights): the two whose values in
-# EfficientLPT are not known (docs/architecture.md section 8); the checkpoints carry EfficientLPS's 0.0 and 0.1.
-FUSION_OVERRIDES = ("score_thresh", "overlap_thresh")
-
-
-def fusion_overrides(params: Mapping[str, Any]) -> dict[str, float]:
-    """infer.fusion_<name> = [] (the checkpoint's) or [value in [0, 1]] for each of FUSION_OVERRIDES."""
-    out = {}
-    for name in FUSION_OVERRIDES:
-        key = f"fusion_{name}"
-        value = params[key]
-        if isinstance(value, list | tuple) and len(value) == 0:
-            continue
-        if (
-            not isinstance(value, list | tuple)
-            or len(value) != 1
-            or isinstance(value[0], bool)
-            or not isinstance(value[0], int | float)
-            or not 0.0 <= value[0] <= 1.0
-        ):
-            raise ConfigError(f"infer.{key} must be [] (the checkpoint's) or one value in [0, 1], got {value!r}")
-        out[name] = float(value[0])
-    return out
-
-
 def check_device(device: str, autocast: bool) -> torch.device:
     """parse_device, and a ConfigError where the device is CUDA and this torch has none."""
     parsed = parse_device(device, autocast)
@@ -131,7 +105,8 @@ class ModelBackend:
         autocast: bool = False,
         fusion: Mapping[str, float] | None = None,
     ) -> ModelBackend:
-        """fusion: panoptic fusion constants that replace the checkpoint's for this run (FUSION_OVERRIDES)."""
+        """fusion: panoptic fusion constants that replace the checkpoint's for this run (stages/infer.py
+        fusion_overrides reads them from the stage parameters)."""
         checkpoint = resolve_checkpoint(path)
         target = check_device(device, autocast)  # before loading, so a bad setting fails fast
         model = load_checkpoint(checkpoint, device=target)
