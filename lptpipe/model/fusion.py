@@ -87,6 +87,15 @@ def paste_mask_logits(logits: torch.Tensor, box: torch.Tensor, pixel_range: tupl
     return pasted[0, 0]
 
 
+def paste_mask(
+    logits: torch.Tensor, box: torch.Tensor, pixel_range: tuple[int, int, int, int], mask_thresh: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A detection's (M, M) mask logits pasted over pixel_range (paste_mask_logits, in float32) and the mask
+    they draw there, sigmoid > mask_thresh: both (rows, cols)."""
+    pasted = paste_mask_logits(logits.float(), box, pixel_range)
+    return pasted, torch.sigmoid(pasted) > mask_thresh
+
+
 class PanopticFusion(nn.Module):
     """forward(semantic_logits, boxes, scores, labels, mask_logits) -> PanopticFusionResult.
 
@@ -169,8 +178,7 @@ class PanopticFusion(nn.Module):
         for index in candidates.tolist():
             pixel_range = box_pixel_range(boxes[index], image_size)
             row0, row1, col0, col1 = pixel_range
-            pasted = paste_mask_logits(mask_logits[index].float(), boxes[index], pixel_range)
-            mask = torch.sigmoid(pasted) > self.mask_thresh
+            pasted, mask = paste_mask(mask_logits[index], boxes[index], pixel_range, self.mask_thresh)
             area = int(mask.sum())
             region = occupied[row0:row1, col0:col1]
             if area > 0 and int((region & mask).sum()) / area > self.overlap_thresh:

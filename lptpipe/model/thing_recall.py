@@ -20,23 +20,12 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from lptpipe.model.fusion import PanopticFusionResult, box_pixel_range, paste_mask_logits
+from lptpipe.model.box_ops import box_iou
+from lptpipe.model.fusion import PanopticFusionResult, box_pixel_range, paste_mask
 
 COUNTS = ("instances", "boxed", "confident", "dropped", "unplaced", "found")
 MATCH_IOU = 0.5
 CONFIDENT_SCORE = 0.5
-
-
-def box_iou_one_to_many(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """IoU of one [x1, y1, x2, y2] box with each row of boxes (N, 4)."""
-    x1 = np.maximum(box[0], boxes[:, 0])
-    y1 = np.maximum(box[1], boxes[:, 1])
-    x2 = np.minimum(box[2], boxes[:, 2])
-    y2 = np.minimum(box[3], boxes[:, 3])
-    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    return inter / np.maximum(area + areas - inter, 1e-9)
 
 
 def detection_mask(
@@ -46,8 +35,7 @@ def detection_mask(
     pixel_range = box_pixel_range(box, image_size)
     row0, row1, col0, col1 = pixel_range
     mask = np.zeros(image_size, dtype=bool)
-    pasted = paste_mask_logits(mask_logits.float(), box.float(), pixel_range)
-    mask[row0:row1, col0:col1] = (torch.sigmoid(pasted) > mask_thresh).cpu().numpy()
+    mask[row0:row1, col0:col1] = paste_mask(mask_logits, box.float(), pixel_range, mask_thresh)[1].cpu().numpy()
     return mask
 
 
@@ -73,7 +61,7 @@ class ThingRecall:
         instance = np.asarray(instance)
         image_size = (int(semantic.shape[0]), int(semantic.shape[1]))
         labelled = semantic > 0
-        boxes = detection["boxes"].float().cpu().numpy().reshape(-1, 4)
+        boxes = detection["boxes"].float().cpu().reshape(-1, 4)
         scores = detection["scores"].float().cpu().numpy()
         classes = detection["labels"].cpu().numpy() + 1
         dropped = fused.overlap_dropped.cpu().numpy()
@@ -88,9 +76,9 @@ class ThingRecall:
             counts = self.counts[cls]
             counts["instances"] += 1
             rows, cols = np.nonzero(pixels)
-            gt_box = np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], dtype=np.float64)
+            gt_box = torch.tensor([[cols.min(), rows.min(), cols.max() + 1, rows.max() + 1]], dtype=torch.float32)
             same = np.flatnonzero(classes == cls)
-            ious = box_iou_one_to_many(gt_box, boxes[same]) if len(same) else np.zeros(0)
+            ious = box_iou(gt_box, boxes[same])[0].numpy()
             if len(same) and ious.max() > MATCH_IOU:
                 counts["boxed"] += 1
                 counts["confident"] += bool(((ious > MATCH_IOU) & (scores[same] >= CONFIDENT_SCORE)).any())
