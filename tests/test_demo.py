@@ -28,6 +28,9 @@ def test_demo_makes_the_data_runs_submits_scores_and_reruns_only_what_a_set_chan
     first = json.loads((demo / "metrics.json").read_text())
     assert first["tracking"]["all"]["PAT"] > 0.9  # the oracle: the ceiling of the non-learned parts
     assert "PAT" in out
+    by_class = json.loads((demo / "metrics.tq-by-class.json").read_text())
+    assert by_class["all"]["TQ"] == first["tracking"]["all"]["TQ"]
+    assert by_class["all"]["recall"] > 0.9 and "TQ by class" in out
 
     # Again: the dataset and every stage are reused.
     code, out = _demo(demo, "--backend", "oracle")

@@ -56,6 +56,24 @@ def test_eval_writes_the_metrics_and_prints_the_table(mini_root, mini_reader, tm
     assert "PAT" in res.output and "vegetation" in res.output and str(out) in res.output
 
 
+def test_tracking_eval_breaks_tq_down_by_class(mini_root, mini_reader, tmp_path) -> None:
+    """Ground truth with every thing id changed at keyframe 2: all matched, so only association costs TQ."""
+    results = tmp_path / "results"
+    _write(results, mini_reader)
+    out = tmp_path / "o" / "metrics.json"
+    res = CliRunner().invoke(cli.app, _args(mini_root, results, out))
+    assert res.exit_code == 0, res.output
+    breakdown = json.loads((tmp_path / "o" / "metrics.tq-by-class.json").read_text())
+    metrics = json.loads(out.read_text())
+    assert breakdown["all"]["TQ"] == pytest.approx(metrics["tracking"]["all"]["TQ"], abs=1e-12)
+    assert breakdown["all"]["tracks"] >= 10 and "car" in breakdown and "pedestrian" in breakdown
+    for name, q in breakdown.items():
+        assert q["matched"] == q["frames"] and q["recall"] == 1.0, name
+        assert q["TQ_perfect_association"] == 1.0, name
+    assert breakdown["all"]["TQ"] < 0.95
+    assert "TQ by class" in res.output and "metrics.tq-by-class.json" in res.output
+
+
 def test_min_inst_points_is_passed_on(mini_root, mini_reader, tmp_path) -> None:
     results = tmp_path / "results"
     _write(results, mini_reader)
@@ -73,6 +91,7 @@ def test_submission_json_decides_the_task(mini_root, mini_reader, tmp_path) -> N
     res = CliRunner().invoke(cli.app, _args(mini_root, results, out))
     assert res.exit_code == 0, res.output
     assert list(json.loads(out.read_text())) == ["segmentation"]
+    assert not (tmp_path / "seg.tq-by-class.json").exists() and "TQ by class" not in res.output
     # Insisting on another task than submission.json names is an error, not a silent override.
     res = CliRunner().invoke(cli.app, _args(mini_root, results, tmp_path / "trk.json", "--task", "tracking"))
     assert isinstance(res.exception, InvalidSubmissionError)

@@ -11,6 +11,7 @@ import warnings
 import numpy as np
 import pytest
 
+from lptpipe.errors import ConfigError
 from lptpipe.evaluation.evaluate import PanopticEvaluator
 from lptpipe.evaluation.frame import segment_frame
 from lptpipe.taxonomy import load_taxonomy
@@ -123,6 +124,24 @@ def _class_names_and_groups() -> tuple[dict[int, str], list[str], list[str]]:
     return {i: n for n, i in coarse.items()}, list(things), list(stuff)
 
 
+def devkit_tracker(scenes: list[tuple[str, list]], min_points: int):
+    """The devkit's PanopticTrackingEval, fed scene by scene with (previous, current) frame pairs like evaluate.py."""
+    trk = devkit_track.PanopticTrackingEval(n_classes=17, min_stuff_cls_id=11, ignore=[0], min_points=min_points)
+    for name, frames in scenes:
+        pred_sem, pred_inst, label_sem, label_inst = [None], [None], [None], [None]
+        for pred, gt in frames:
+            label_sem.append(G2C[gt // 1000])
+            label_sem = label_sem[-2:]
+            label_inst.append(gt)
+            label_inst = label_inst[-2:]
+            pred_sem.append(pred // 1000)
+            pred_sem = pred_sem[-2:]
+            pred_inst.append(pred)
+            pred_inst = pred_inst[-2:]
+            trk.add_batch(name, pred_sem, pred_inst, label_sem, label_inst)
+    return trk
+
+
 def devkit_result(scenes: list[tuple[str, list]], task: str, min_points: int) -> dict:
     """What NuScenesPanopticEval.evaluate() writes, from the devkit's evaluators fed like evaluate.py does."""
     id2name, things, stuff = _class_names_and_groups()
@@ -137,19 +156,7 @@ def devkit_result(scenes: list[tuple[str, list]], task: str, min_points: int) ->
     out = {"segmentation": wrapper.wrap_result_segmentation(pq, sq, rq, miou, all_pq, all_sq, all_rq, all_iou)}
     if task != "tracking":
         return out
-    trk = devkit_track.PanopticTrackingEval(n_classes=17, min_stuff_cls_id=11, ignore=[0], min_points=min_points)
-    for name, frames in scenes:
-        pred_sem, pred_inst, label_sem, label_inst = [None], [None], [None], [None]
-        for pred, gt in frames:
-            label_sem.append(G2C[gt // 1000])
-            label_sem = label_sem[-2:]
-            label_inst.append(gt)
-            label_inst = label_inst[-2:]
-            pred_sem.append(pred // 1000)
-            pred_sem = pred_sem[-2:]
-            pred_inst.append(pred)
-            pred_inst = pred_inst[-2:]
-            trk.add_batch(name, pred_sem, pred_inst, label_sem, label_inst)
+    trk = devkit_tracker(scenes, min_points)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         pat, mean_pq, mean_tq = trk.get_pat()
@@ -164,12 +171,16 @@ def devkit_result(scenes: list[tuple[str, list]], task: str, min_points: int) ->
     return out
 
 
-def ours_result(scenes: list[tuple[str, list]], task: str, min_points: int) -> dict:
+def ours_evaluator(scenes: list[tuple[str, list]], task: str, min_points: int) -> PanopticEvaluator:
     ev = PanopticEvaluator(task, min_points)
     for name, frames in scenes:
         for pred, gt in frames:
             ev.add(name, segment_frame(pred, gt, G2C))
-    return ev.result()
+    return ev
+
+
+def ours_result(scenes: list[tuple[str, list]], task: str, min_points: int) -> dict:
+    return ours_evaluator(scenes, task, min_points).result()
 
 
 def assert_same(ours: dict, theirs: dict, tol: float = 1e-9, path: str = "") -> int:
@@ -260,14 +271,8 @@ def test_no_thing_ground_truth_gives_nan_where_devkit_fails() -> None:
     for key in ("TQ", "PAT", "LSTQ", "S_assoc", "MOTSA", "sMOTSA", "MOTSP"):
         assert math.isnan(trk[key]), key
     assert trk["PQ"] > 0 and trk["PTQ"] > 0
-    dev = devkit_track.PanopticTrackingEval(n_classes=17, min_stuff_cls_id=11, ignore=[0], min_points=15)
-    ps, pi, ls, li = [None], [None], [None], [None]
-    for pred, gt in frames:
-        ls = [*ls, G2C[gt // 1000]][-2:]
-        li = [*li, gt][-2:]
-        ps = [*ps, pred // 1000][-2:]
-        pi = [*pi, pred][-2:]
-        dev.add_batch("scene-s", ps, pi, ls, li)
+    assert ours_evaluator(scenes, "tracking", 15).tq_by_class() == {}
+    dev = devkit_tracker(scenes, 15)
     with pytest.raises(ZeroDivisionError):
         dev.get_pat()
     with warnings.catch_warnings():
@@ -307,3 +312,69 @@ def test_accumulators_are_bit_identical() -> None:
     # from the float32 ones: the two PQs of the devkit's output are not the same number.
     np.testing.assert_array_equal(ours.panoptic.iou_sum, dev_seg.pan_iou)
     assert not np.array_equal(ours.panoptic.iou_sum, q.iou_sum)
+
+
+# ------------------------------------------------------------------------------------------------
+# The TQ breakdown by class (not a devkit output; checked against the devkit's own TQ per class)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_tq_by_class_equals_devkit_tq_of_each_class(seed: int) -> None:
+    scenes = _scenes(seed, n_scenes=4, n_frames=8)
+    ours = ours_evaluator(scenes, "tracking", 15)
+    by_class = ours.tq_by_class()
+    trk = devkit_tracker(scenes, 15)
+    names = load_taxonomy().challenge_names
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        assert by_class["all"]["TQ"] == pytest.approx(float(trk.get_pat()[2]), abs=1e-12)
+        seen = 0
+        for cl in THING_CHALLENGE:
+            entries = [ids for seq in trk.sequences for ids in trk.instance_gts[seq][cl].values()]
+            if not entries:
+                assert names[cl] not in by_class
+                continue
+            seen += 1
+            q = by_class[names[cl]]
+            # The devkit's TQ over this class's tracks only: its get_pat loops over self.include.
+            trk.include = np.array([cl])
+            assert q["TQ"] == pytest.approx(float(trk.get_pat()[2]), abs=1e-12), names[cl]
+            assert q["tracks"] == len(entries)
+            assert q["frames"] == sum(len(ids) for ids in entries)
+            # The devkit writes 1 for a frame without a match.
+            assert q["matched"] == sum(int(np.sum(np.asarray(ids) != 1)) for ids in entries)
+            assert 0 <= q["recall"] <= 1
+    assert seen >= 5
+    assert sum(by_class[n]["tracks"] for n in by_class if n != "all") == by_class["all"]["tracks"]
+
+
+def test_tq_by_class_hand_computed_case() -> None:
+    """A car matched as A, A, B, nothing, B and a pedestrian never matched, computed by hand."""
+    car, ped = 17 * 1000 + 1, 2 * 1000 + 2          # general vehicle.car, human.pedestrian.adult
+    frames = []
+    for t, pred_car in enumerate([4001, 4001, 4002, 0, 4002]):
+        gt = np.array([car] * 40 + [ped] * 20 + [24000] * 100, dtype=np.uint16)
+        pred = np.array([pred_car] * 40 + [11000] * 20 + [11000] * 100, dtype=np.uint16)
+        if t == 3:
+            pred[:40] = 11000  # the car's points predicted as driveable surface: no match
+        frames.append((pred, gt))
+    scenes = [("scene-h", frames)]
+    by_class = ours_evaluator(scenes, "tracking", 15).tq_by_class()
+    q = by_class["car"]
+    assert (q["tracks"], q["frames"], q["matched"], q["recall"]) == (1, 5, 4, 0.8)
+    # AQ = (2^2 / 5 + 2^2 / 5) / 5 = 0.32; switches A->B, B->nothing, nothing->B: IS = 1 - 3/4.
+    assert q["TQ"] == pytest.approx(np.sqrt(0.32 * 0.25))
+    # Perfectly associated: AQ = (4/5)^2, switches only at the lost frame and after it: IS = 1 - 2/4.
+    assert q["TQ_perfect_association"] == pytest.approx(np.sqrt(0.64 * 0.5))
+    p = by_class["pedestrian"]
+    assert (p["tracks"], p["frames"], p["matched"], p["TQ"], p["TQ_perfect_association"]) == (1, 5, 0, 0.0, 0.0)
+    assert by_class["all"]["TQ"] == pytest.approx(np.sqrt(0.08) / 2)
+    assert by_class["all"]["TQ"] == pytest.approx(ours_result(scenes, "tracking", 15)["tracking"]["all"]["TQ"])
+    assert by_class["all"]["TQ"] == pytest.approx(float(devkit_tracker(scenes, 15).get_pat()[2]))
+    assert set(by_class) == {"all", "car", "pedestrian"}
+
+
+def test_tq_by_class_needs_task_tracking() -> None:
+    ev = ours_evaluator(_scenes(3, n_scenes=1, n_frames=2), "segmentation", 15)
+    with pytest.raises(ConfigError, match="tracking"):
+        ev.tq_by_class()

@@ -42,10 +42,11 @@ def demo(
     import dataclasses
     import json
 
+    from lptpipe.commands.eval import tq_breakdown_path
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.data.synth import make_dataset
-    from lptpipe.evaluation.evaluate import evaluate
-    from lptpipe.evaluation.table import render_table
+    from lptpipe.evaluation.evaluate import score
+    from lptpipe.evaluation.table import render_table, render_tq_table
     from lptpipe.submission.report import render_problems
     from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings, write_submission
 
@@ -82,7 +83,11 @@ def demo(
         raise typer.Exit(1)
     typer.echo(f"submission: {results} is valid ({sum(len(reader.scene(s)) for s in scenes)} keyframes)", err=True)
 
-    metrics = evaluate(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking")
+    evaluator = score(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking")
+    metrics, by_class = evaluator.result(), evaluator.tq_by_class()
     (directory / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    tq_breakdown_path(directory / "metrics.json").write_text(json.dumps(by_class, indent=2) + "\n")
     typer.echo(render_table(metrics, title=f"lptpipe demo: {backend} backend on synthetic {split} ({directory})"))
     typer.echo(f"metrics written to {directory / 'metrics.json'}")
+    typer.echo("")
+    typer.echo(render_tq_table(by_class))

@@ -61,14 +61,16 @@ def eval_command(
     (`lptpipe validate-submission`); if anything is wrong, every problem is listed and nothing is
     scored (exit 2). With --work the labels of a finished `lptpipe run` are scored directly, without
     writing a submission; the dataset is the one the run used. Writes the metrics JSON and prints a
-    per-class table in percent.
+    per-class table in percent. For tracking it also prints and writes (<out stem>.tq-by-class.json)
+    what the devkit does not: TQ per thing class with its tracks, the share of their frames matched, and
+    the TQ those matches would give if perfectly associated, which tells detection losses from tracking ones.
     """
     import json
 
     from lptpipe.data.nuscenes import NuScenesReader
-    from lptpipe.evaluation.evaluate import evaluate
+    from lptpipe.evaluation.evaluate import score
     from lptpipe.evaluation.sources import SubmissionFolder
-    from lptpipe.evaluation.table import render_table
+    from lptpipe.evaluation.table import render_table, render_tq_table
     from lptpipe.submission.layout import check_task, submission_json_path
     from lptpipe.submission.validator import validate_submission
 
@@ -105,13 +107,32 @@ def eval_command(
         out = out if out is not None else Path(work) / f"metrics-{split}-{scored_task}.json"
         source = str(work)
 
-    metrics = evaluate(reader, split, predictions, task=scored_task, min_inst_points=min_inst_points,
-                       progress=progress)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(metrics, f, indent=2)
-    tmp.replace(out)
+    evaluator = score(reader, split, predictions, task=scored_task, min_inst_points=min_inst_points,
+                      progress=progress)
+    metrics = evaluator.result()
+    _write_json(out, metrics)
     typer.echo(render_table(metrics, title=f"Panoptic nuScenes {scored_task}, {version} {split}, "
                                           f"min_inst_points {min_inst_points}: {source}"))
     typer.echo(f"metrics written to {out}")
+    if scored_task == "tracking":
+        by_class = evaluator.tq_by_class()
+        breakdown = tq_breakdown_path(out)
+        _write_json(breakdown, by_class)
+        typer.echo("")
+        typer.echo(render_tq_table(by_class))
+        typer.echo(f"TQ breakdown written to {breakdown}")
+
+
+def tq_breakdown_path(metrics_json: Path) -> Path:
+    """Beside the devkit-shaped metrics JSON, which must keep the devkit's keys and nothing else."""
+    return metrics_json.with_name(f"{metrics_json.stem}.tq-by-class.json")
+
+
+def _write_json(path: Path, content: dict) -> None:
+    import json
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(content, f, indent=2)
+    tmp.replace(path)

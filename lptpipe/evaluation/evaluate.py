@@ -4,6 +4,8 @@
 keyframes in order, reads the ground truth through NuScenesReader and the predictions through any
 PredictionSource, reduces every keyframe once to its segment tables (frame.py) and feeds them to
 the metric classes. Its result has the structure and keys of the devkit's <task>-result.json.
+`score` does the same and returns the fed evaluator, for what the devkit does not report
+(PanopticEvaluator.tq_by_class).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from lptpipe.evaluation.panoptic_quality import PanopticQuality
 from lptpipe.evaluation.panoptic_tracking import PanopticTrackingQuality
 from lptpipe.evaluation.semantic import SemanticIoU
 from lptpipe.evaluation.sources import PredictionSource, check_prediction
-from lptpipe.evaluation.tracking_quality import TrackingQuality, pat
+from lptpipe.evaluation.tracking_quality import ClassTrackingQuality, TrackingQuality, pat
 from lptpipe.manifests import official_splits
 from lptpipe.taxonomy import LABEL_DIVISOR, STUFF_CLASSES, THING_CLASSES, load_taxonomy
 
@@ -62,6 +64,26 @@ class PanopticEvaluator:
         if self.task == "tracking":
             out["tracking"] = self._tracking()
         return out
+
+    def tq_by_class(self) -> dict[str, dict[str, float]]:
+        """TQ split by thing class ("all" and each class with tracks): tracks, frames, matched, recall, TQ and
+        TQ_perfect_association (TrackingQuality.by_class). Task tracking only; not part of the devkit's result."""
+        if self.task != "tracking":
+            raise ConfigError("the TQ breakdown is a tracking metric: score with task tracking")
+        classes = self.tracking_quality.by_class()
+        if not classes:
+            return {}
+        tracks = sum(q.tracks for q in classes.values())
+        # Track-weighted, so "all" TQ is the devkit's TQ.
+        overall = ClassTrackingQuality(
+            tracks=tracks, frames=sum(q.frames for q in classes.values()),
+            matched=sum(q.matched for q in classes.values()),
+            tq=sum(q.tq * q.tracks for q in classes.values()) / tracks,
+            tq_perfect_association=sum(q.tq_perfect_association * q.tracks for q in classes.values()) / tracks,
+        )
+        rows = {"all": overall, **{self.class_names[c]: q for c, q in classes.items()}}
+        return {name: {"tracks": q.tracks, "frames": q.frames, "matched": q.matched, "recall": q.recall,
+                       "TQ": q.tq, "TQ_perfect_association": q.tq_perfect_association} for name, q in rows.items()}
 
     def _segmentation(self) -> dict[str, Any]:
         sem = self.semantic.compute()
@@ -131,6 +153,12 @@ def evaluate(reader: NuScenesReader, split: str, predictions: PredictionSource, 
     "tracking" as well. Metrics with nothing to average are NaN, as in the devkit; the one case
     where the devkit raises instead (TQ / PAT with no ground-truth track at all) gives NaN too.
     """
+    return score(reader, split, predictions, task=task, min_inst_points=min_inst_points, progress=progress).result()
+
+
+def score(reader: NuScenesReader, split: str, predictions: PredictionSource, *, task: str = "tracking",
+          min_inst_points: int = DEFAULT_MIN_INST_POINTS, progress: bool = False) -> PanopticEvaluator:
+    """The evaluator `evaluate` feeds, fed: its result() is evaluate's return value."""
     evaluator = PanopticEvaluator(task, min_inst_points)
     general_to_challenge = load_taxonomy().general_to_challenge.astype(np.int64)
     scenes = [(name, reader.scene(name).keyframes) for name in split_scenes(reader, split)]
@@ -146,4 +174,4 @@ def evaluate(reader: NuScenesReader, split: str, predictions: PredictionSource, 
                 pred = check_prediction(predictions(scan.token), gt.shape[0], _describe(predictions, scan.token))
                 evaluator.add(name, segment_frame(pred, gt, general_to_challenge))
                 bar.update()
-    return evaluator.result()
+    return evaluator

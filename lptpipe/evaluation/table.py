@@ -44,3 +44,22 @@ def render_table(result: dict[str, Any], title: str = "") -> str:
         lines.append("              " + "  ".join(metrics[6:]))
     lines.append("(percent; means over all 16 classes for PQ/SQ/RQ/mIoU, over classes with ground truth for PTQ)")
     return "\n".join(lines)
+
+
+def render_tq_table(by_class: dict[str, dict[str, float]]) -> str:
+    """The TQ breakdown (PanopticEvaluator.tq_by_class): where each class's tracks lose TQ, in percent."""
+    if not by_class:
+        return "TQ by class: no ground-truth track"
+    names = [n for n in load_taxonomy().challenge_names if n in by_class]
+    width = max(len(n) for n in [*names, "all"]) + 2
+    header = ("class".ljust(width) + "tracks".rjust(8) + "share".rjust(8) + "recall".rjust(8) + "TQ".rjust(8)
+              + "TQ*".rjust(8))
+    total = by_class["all"]["tracks"]
+    lines = ["TQ by class (TQ* = with these matches perfectly associated; the gap to it is the tracker's, "
+             "the rest detection's)", header, "-" * len(header)]
+    for name in [*names, "all"]:
+        q = by_class[name]
+        row = [q["tracks"] / total, q["recall"], q["TQ"], q["TQ_perfect_association"]]
+        lines.append(name.ljust(width) + f"{q['tracks']:8d}" + "".join(_pct(v).rjust(8) for v in row))
+    lines.append("(share: of all tracks, the weight of the class in TQ; recall: of the track frames, matched)")
+    return "\n".join(lines)

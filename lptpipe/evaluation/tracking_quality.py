@@ -11,9 +11,20 @@ a match with the void label 0 counts as nothing. Then, per track:
 - IS = 1 if L = 1, else 1 - n_sw / (L - 1), where a switch is a frame whose match differs from the
   previous frame's, or whose previous frame had no match (losing and regaining a match is 2).
 - TQ = mean over all tracks of sqrt(AQ * IS); PAT = 2 PQ TQ / (PQ + TQ).
+
+TQ is a mean over tracks, not over classes, so the frequent classes weigh most. `by_class` splits it
+(the track-weighted mean of the classes' TQ is TQ) and says, per class, which of its two causes costs
+more: frames where no prediction matched (detection) or matches that carry different labels or
+labels found elsewhere (association). Its `tq_perfect_association` keeps every match and counts a
+track's matched frames as one label of its own: AQ = (M / L)^2 for M matched frames, and a switch
+only where a match is lost or regained. With the same matches no tracker does better, but for one
+quirk of the devkit: a label also matched in frames where it has at most min_points points gets a
+negative FPA, which raises its AQ above (TPA / L)^2.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,11 +34,47 @@ VOID = 0
 _KEY = 1 << 15  # labels are below 2**15
 
 
+@dataclass(frozen=True)
+class ClassTrackingQuality:
+    """TQ of one thing class's tracks, and how much of it detection and association cost."""
+
+    tracks: int                     # ground-truth tracks (instances with a frame of > min_points points)
+    frames: int                     # (track, keyframe) pairs where the track has > min_points points
+    matched: int                    # of those, frames matched (IoU > 0.5) to a prediction
+    tq: float                       # mean of sqrt(AQ * IS) over the class's tracks; NaN without tracks
+    tq_perfect_association: float   # the same with the matches kept and perfectly associated
+
+    @property
+    def recall(self) -> float:
+        """The share of track frames matched: what detection leaves to the tracker."""
+        return self.matched / self.frames if self.frames else float("nan")
+
+
+@dataclass(frozen=True)
+class _Tracks:
+    """One row per ground-truth track."""
+
+    cls: np.ndarray        # challenge class
+    length: np.ndarray     # L, frames with > min_points points
+    matched: np.ndarray    # M, of those matched
+    score: np.ndarray      # sqrt(AQ * IS)
+    score_perfect_association: np.ndarray
+
+
+def _identity(track: np.ndarray, length: np.ndarray, switch: np.ndarray) -> np.ndarray:
+    """IS per track from the switch flags of consecutive frame pairs (switch[i]: frames i and i + 1)."""
+    same_track = track[1:] == track[:-1]
+    switches = np.bincount(track[1:][same_track & switch], minlength=length.shape[0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(length > 1, 1.0 - switches / (length - 1.0), 1.0)
+
+
 class TrackingQuality:
     def __init__(self, min_points: int) -> None:
         self.min_points = min_points
         self._scene_index: dict[str, int] = {}
         self._track_key: list[np.ndarray] = []     # scene * 2**15 + gt label, one per (track, frame)
+        self._track_class: list[np.ndarray] = []   # its challenge class
         self._match: list[np.ndarray] = []         # matched pred label, or VOID
         self._pred_key: list[np.ndarray] = []      # scene * 2**15 + pred label, one per frame where it is big
 
@@ -39,28 +86,50 @@ class TrackingQuality:
         # IoU > 0.5 leaves at most one matching prediction per ground truth.
         match[frame.pair_gt[hit]] = frame.pred_label[frame.pair_pred[hit]]
         self._track_key.append(s * _KEY + frame.gt_label[big_gt])
+        self._track_class.append(frame.gt_class[big_gt])
         self._match.append(match[big_gt])
         self._pred_key.append(s * _KEY + frame.pred_label[frame.pred_area > self.min_points])
 
     def compute(self) -> float:
         """TQ; NaN when there is no track at all (the devkit raises ZeroDivisionError there)."""
-        if not self._track_key:
+        tracks = self._tracks()
+        if tracks is None:
             return float("nan")
+        return float(np.mean(tracks.score))
+
+    def by_class(self) -> dict[int, ClassTrackingQuality]:
+        """Challenge thing class -> its tracks' TQ, recall and perfect-association TQ (classes with tracks)."""
+        tracks = self._tracks()
+        if tracks is None:
+            return {}
+        out = {}
+        for c in np.unique(tracks.cls):
+            of = tracks.cls == c
+            out[int(c)] = ClassTrackingQuality(
+                tracks=int(of.sum()), frames=int(tracks.length[of].sum()), matched=int(tracks.matched[of].sum()),
+                tq=float(np.mean(tracks.score[of])),
+                tq_perfect_association=float(np.mean(tracks.score_perfect_association[of])),
+            )
+        return out
+
+    def _tracks(self) -> _Tracks | None:
+        if not self._track_key:
+            return None
         keys = np.concatenate(self._track_key)
         if keys.shape[0] == 0:
-            return float("nan")
+            return None
         order = np.argsort(keys, kind="stable")  # by track, frames in order within a track
         keys, match = keys[order], np.concatenate(self._match)[order]
-        tracks, track, length = np.unique(keys, return_inverse=True, return_counts=True)
+        tracks, first, track, length = np.unique(keys, return_index=True, return_inverse=True, return_counts=True)
+        cls = np.concatenate(self._track_class)[order][first]
 
-        same_track = track[1:] == track[:-1]
-        switch = same_track & ((match[1:] != match[:-1]) | (match[:-1] == VOID))
-        switches = np.bincount(track[1:][switch], minlength=tracks.shape[0])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            identity = np.where(length > 1, 1.0 - switches / (length - 1.0), 1.0)
+        matched = match != VOID
+        identity = _identity(track, length, (match[1:] != match[:-1]) | ~matched[:-1])
+        # One label per track: a switch only where a match is lost (label -> nothing) or after no match.
+        identity_perfect = _identity(track, length, ~matched[:-1] | ~matched[1:])
+        matched_frames = np.bincount(track[matched], minlength=tracks.shape[0])
 
         # TPA per (track, matched label), labels ascending within a track.
-        matched = match != VOID
         pair = track[matched].astype(np.int64) * _KEY + match[matched]
         pair, tpa = np.unique(pair, return_counts=True)
         pair_track, pair_label = pair // _KEY, pair % _KEY
@@ -75,7 +144,10 @@ class TrackingQuality:
         l_pair = length[pair_track]
         aq_terms = tpa.astype(np.float64) ** 2 / (l_pair + fpa).astype(np.float64)
         association = np.bincount(pair_track, weights=aq_terms, minlength=tracks.shape[0]) / length
-        return float(np.mean(np.sqrt(association * identity)))
+        association_perfect = (matched_frames / length) ** 2
+        return _Tracks(cls=cls, length=length, matched=matched_frames,
+                       score=np.sqrt(association * identity),
+                       score_perfect_association=np.sqrt(association_perfect * identity_perfect))
 
 
 def pat(pq: float, tq: float) -> float:
