@@ -136,6 +136,7 @@ class TrackStitcher:
 
         # Votes from the points this triplet shares with the previous one.
         shared_local, shared_global = [], []
+        previous_tracks: dict[int, np.ndarray] = {}  # per shared scan, its thing track labels
         for m, scan in enumerate(scan_indices):
             previous = self._stored.get(scan)
             if previous is None:
@@ -145,8 +146,9 @@ class TrackStitcher:
                     f"keyframe {current}: scan {scan} has {sizes[m]} points here but {previous.shape[0]} "
                     f"in the previous triplet; shared scans must hold the same points in the same order"
                 )
+            previous_tracks[scan] = _thing_track_labels(previous)
             shared_local.append(local[starts[m]:starts[m + 1]])
-            shared_global.append(_thing_track_labels(previous))
+            shared_global.append(previous_tracks[scan])
         if shared_local:
             overlaps = count_overlaps(np.concatenate(shared_local), np.concatenate(shared_global), num_local)
             matched = match_one_to_one(
@@ -157,7 +159,7 @@ class TrackStitcher:
         else:
             matched = np.zeros(num_local, dtype=np.int64)
 
-        lost = self._lost_tracks(matched, scan_indices) if self.params.bridge_missed_triplet else {}
+        lost = _lost_tracks(matched, previous_tracks) if self.params.bridge_missed_triplet else {}
         track_id = matched % LABEL_DIVISOR
         busy = self._ids.new_busy_mask()
         busy[local_class[matched > 0], track_id[matched > 0]] = True
@@ -185,7 +187,7 @@ class TrackStitcher:
         stored = {scan_indices[m]: label[starts[m]:starts[m + 1]].copy() for m in range(keep_from, len(scan_indices))}
         for scan, lost_labels in lost.items():
             if scan in stored:
-                _carry_lost_tracks(stored[scan], self._stored[scan], lost_labels)
+                _carry_lost_tracks(stored[scan], self._stored[scan], previous_tracks[scan], lost_labels)
         self._stored = stored
         self._last_scan = current
         self._triplets += 1
@@ -217,18 +219,6 @@ class TrackStitcher:
             ids_reused=self._ids_reused,
             ids_used=used,
         )
-
-    def _lost_tracks(self, matched: np.ndarray, scan_indices: list[int]) -> dict[int, np.ndarray]:
-        """Per stored scan that this triplet holds: the global labels of the tracks on it that no instance of
-        this triplet continued (ascending int64)."""
-        continued = matched[matched > 0]
-        lost: dict[int, np.ndarray] = {}
-        for scan in scan_indices:
-            previous = self._stored.get(scan)
-            if previous is not None:
-                tracks = np.unique(_thing_track_labels(previous))
-                lost[scan] = tracks[(tracks > 0) & ~np.isin(tracks, continued)]
-        return lost
 
     def _check_members(
         self, members: Sequence[tuple[int, np.ndarray, np.ndarray]]
@@ -289,11 +279,24 @@ def _index_local_instances(semantic: np.ndarray, instance: np.ndarray, current: 
     return local, local_class
 
 
-def _carry_lost_tracks(stored: np.ndarray, previous: np.ndarray, lost_labels: np.ndarray) -> None:
-    """Puts the lost tracks' labels of `previous` back into `stored` (the same scan's labelling by the newer
-    triplet) where the newer triplet gave the point no track, so that the next triplet, which still holds
-    this scan, can continue them. Only the stored copy changes: the scan's output was written before."""
-    carry = np.isin(_thing_track_labels(previous), lost_labels) & (_thing_track_labels(stored) == 0)
+def _lost_tracks(matched: np.ndarray, previous_tracks: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """Per stored scan that this triplet holds (its thing track labels): the global labels of the tracks on it
+    that no instance of this triplet continued (ascending int64)."""
+    continued = matched[matched > 0]
+    lost: dict[int, np.ndarray] = {}
+    for scan, track_labels in previous_tracks.items():
+        tracks = np.unique(track_labels)
+        lost[scan] = tracks[(tracks > 0) & ~np.isin(tracks, continued)]
+    return lost
+
+
+def _carry_lost_tracks(stored: np.ndarray, previous: np.ndarray, previous_tracks: np.ndarray,
+                       lost_labels: np.ndarray) -> None:
+    """Puts the lost tracks' labels of `previous` (whose thing track labels are `previous_tracks`) back into
+    `stored` (the same scan's labelling by the newer triplet) where the newer triplet gave the point no track,
+    so that the next triplet, which still holds this scan, can continue them. Only the stored copy changes:
+    the scan's output was written before."""
+    carry = np.isin(previous_tracks, lost_labels) & (_thing_track_labels(stored) == 0)
     stored[carry] = previous[carry]
 
 
