@@ -55,17 +55,9 @@ def test_eval_writes_the_metrics_and_prints_the_table(mini_root, mini_reader, tm
     assert written["tracking"]["all"]["PTQ"] < 1.0  # the id change is an ID switch per track
     assert "PAT" in res.output and "vegetation" in res.output and str(out) in res.output
 
-
-def test_tracking_eval_breaks_tq_down_by_class(mini_root, mini_reader, tmp_path) -> None:
-    """Ground truth with every thing id changed at keyframe 2: all matched, so only association costs TQ."""
-    results = tmp_path / "results"
-    _write(results, mini_reader)
-    out = tmp_path / "o" / "metrics.json"
-    res = CliRunner().invoke(cli.app, _args(mini_root, results, out))
-    assert res.exit_code == 0, res.output
+    # Beside it, TQ by class. Every thing is matched in every frame, so only association costs TQ here.
     breakdown = json.loads((tmp_path / "o" / "metrics.tq-by-class.json").read_text())
-    metrics = json.loads(out.read_text())
-    assert breakdown["all"]["TQ"] == pytest.approx(metrics["tracking"]["all"]["TQ"], abs=1e-12)
+    assert breakdown["all"]["TQ"] == pytest.approx(written["tracking"]["all"]["TQ"], abs=1e-12)
     assert breakdown["all"]["tracks"] >= 10 and "car" in breakdown and "pedestrian" in breakdown
     for name, q in breakdown.items():
         assert q["matched"] == q["frames"] and q["recall"] == 1.0, name
