@@ -41,7 +41,7 @@ class ClassTrackingQuality:
     tracks: int                     # ground-truth tracks (instances with a frame of > min_points points)
     frames: int                     # (track, keyframe) pairs where the track has > min_points points
     matched: int                    # of those, frames matched (IoU > 0.5) to a prediction
-    tq: float                       # mean of sqrt(AQ * IS) over the class's tracks; NaN without tracks
+    tq: float                       # mean of sqrt(AQ * IS) over the class's tracks
     tq_perfect_association: float   # the same with the matches kept and perfectly associated
 
     @property
