@@ -22,7 +22,7 @@
 #   ITERS []                            override the protocol's 2500 iterations (short checks)
 #   BATCH []                            override the protocol's batch of 4 (e.g. 16 on a GPU)
 #   LR_STEPS []                         override the lr steps [1600, 2200] (give them with ITERS), e.g. 32000,44000
-#   CYCLES ["1800:1150,1580 1800:1150,1580 1200:770,1055 800:512,704"]
+#   CYCLES ["1800:1150,1580 1800:1150,1580 1200:770,1055 800:512,704 1400:896,1232"]
 #                                       the cycles after the first, each ITERATIONS:LR_STEPS (the steps at 64 %
 #                                       and 88 % of it, as the protocol's); empty: none, ship the first cycle's
 #                                       model (a GPU run of the full 50,000-iteration protocol wants none)
@@ -42,7 +42,7 @@ ITERS=${ITERS:-}
 BATCH=${BATCH:-}
 LR_STEPS=${LR_STEPS:-}
 DEVICE=${DEVICE:-cpu}
-CYCLES=${CYCLES-1800:1150,1580 1800:1150,1580 1200:770,1055 800:512,704}
+CYCLES=${CYCLES-1800:1150,1580 1800:1150,1580 1200:770,1055 800:512,704 1400:896,1232}
 INSTALL=${INSTALL:-1}
 PYTHON=${PYTHON:-python}
 lptpipe() { "$PYTHON" -m lptpipe.cli "$@"; }
