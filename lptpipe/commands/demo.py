@@ -40,9 +40,8 @@ def demo(
     reuses what is there and redoes only what changed.
     """
     import dataclasses
-    import json
 
-    from lptpipe.commands.eval import tq_breakdown_path
+    from lptpipe.commands.eval import tq_breakdown_path, write_json
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.data.synth import make_dataset
     from lptpipe.evaluation.evaluate import score
@@ -85,8 +84,8 @@ def demo(
 
     evaluator = score(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking")
     metrics, by_class = evaluator.result(), evaluator.tq_by_class()
-    (directory / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    tq_breakdown_path(directory / "metrics.json").write_text(json.dumps(by_class, indent=2) + "\n")
+    write_json(directory / "metrics.json", metrics)
+    write_json(tq_breakdown_path(directory / "metrics.json"), by_class)
     typer.echo(render_table(metrics, title=f"lptpipe demo: {backend} backend on synthetic {split} ({directory})"))
     typer.echo(f"metrics written to {directory / 'metrics.json'}")
     typer.echo("")

@@ -110,14 +110,14 @@ def eval_command(
     evaluator = score(reader, split, predictions, task=scored_task, min_inst_points=min_inst_points,
                       progress=progress)
     metrics = evaluator.result()
-    _write_json(out, metrics)
+    write_json(out, metrics)
     typer.echo(render_table(metrics, title=f"Panoptic nuScenes {scored_task}, {version} {split}, "
                                           f"min_inst_points {min_inst_points}: {source}"))
     typer.echo(f"metrics written to {out}")
     if scored_task == "tracking":
         by_class = evaluator.tq_by_class()
         breakdown = tq_breakdown_path(out)
-        _write_json(breakdown, by_class)
+        write_json(breakdown, by_class)
         typer.echo("")
         typer.echo(render_tq_table(by_class))
         typer.echo(f"TQ breakdown written to {breakdown}")
@@ -128,11 +128,11 @@ def tq_breakdown_path(metrics_json: Path) -> Path:
     return metrics_json.with_name(f"{metrics_json.stem}.tq-by-class.json")
 
 
-def _write_json(path: Path, content: dict) -> None:
+def write_json(path: Path, content: dict) -> None:
+    """`content` as indented JSON at `path` (parents made), atomically: a reader never sees half a file."""
     import json
 
+    from lptpipe.pipeline.atomic import atomic_write_text
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(content, f, indent=2)
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(content, indent=2))
