@@ -23,7 +23,7 @@ from lptpipe.evaluation.panoptic_quality import PanopticQuality
 from lptpipe.evaluation.panoptic_tracking import PanopticTrackingQuality
 from lptpipe.evaluation.semantic import SemanticIoU
 from lptpipe.evaluation.sources import PredictionSource, check_prediction
-from lptpipe.evaluation.tracking_quality import ClassTrackingQuality, TrackingQuality, pat
+from lptpipe.evaluation.tracking_quality import TrackingQuality, pat
 from lptpipe.manifests import official_splits
 from lptpipe.taxonomy import LABEL_DIVISOR, STUFF_CLASSES, THING_CLASSES, load_taxonomy
 
@@ -67,20 +67,12 @@ class PanopticEvaluator:
 
     def tq_by_class(self) -> dict[str, dict[str, float]]:
         """TQ split by thing class ("all" and each class with tracks): tracks, frames, matched, recall, TQ and
-        TQ_perfect_association (TrackingQuality.by_class). Task tracking only; not part of the devkit's result."""
+        TQ_perfect_association (TrackingQuality.breakdown). Task tracking only; not part of the devkit's result."""
         if self.task != "tracking":
             raise ConfigError("the TQ breakdown is a tracking metric: score with task tracking")
-        classes = self.tracking_quality.by_class()
-        if not classes:
+        overall, classes = self.tracking_quality.breakdown()
+        if overall is None:
             return {}
-        tracks = sum(q.tracks for q in classes.values())
-        # Track-weighted, so "all" TQ is the devkit's TQ.
-        overall = ClassTrackingQuality(
-            tracks=tracks, frames=sum(q.frames for q in classes.values()),
-            matched=sum(q.matched for q in classes.values()),
-            tq=sum(q.tq * q.tracks for q in classes.values()) / tracks,
-            tq_perfect_association=sum(q.tq_perfect_association * q.tracks for q in classes.values()) / tracks,
-        )
         rows = {"all": overall, **{self.class_names[c]: q for c, q in classes.items()}}
         return {name: {"tracks": q.tracks, "frames": q.frames, "matched": q.matched, "recall": q.recall,
                        "TQ": q.tq, "TQ_perfect_association": q.tq_perfect_association} for name, q in rows.items()}

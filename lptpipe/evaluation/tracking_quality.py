@@ -12,7 +12,7 @@ a match with the void label 0 counts as nothing. Then, per track:
   previous frame's, or whose previous frame had no match (losing and regaining a match is 2).
 - TQ = mean over all tracks of sqrt(AQ * IS); PAT = 2 PQ TQ / (PQ + TQ).
 
-TQ is a mean over tracks, not over classes, so the frequent classes weigh most. `by_class` splits it
+TQ is a mean over tracks, not over classes, so the frequent classes weigh most. `breakdown` splits it
 (the track-weighted mean of the classes' TQ is TQ) and says, per class, which of its two causes costs
 more: frames where no prediction matched (detection) or matches that carry different labels or
 labels found elsewhere (association). Its `tq_perfect_association` keeps every match and counts a
@@ -61,6 +61,15 @@ class _Tracks:
     score_perfect_association: np.ndarray
 
 
+def _summary(tracks: _Tracks, of: np.ndarray) -> ClassTrackingQuality:
+    """The tracks selected by the bool mask `of`, summed and averaged."""
+    return ClassTrackingQuality(
+        tracks=int(of.sum()), frames=int(tracks.length[of].sum()), matched=int(tracks.matched[of].sum()),
+        tq=float(np.mean(tracks.score[of])),
+        tq_perfect_association=float(np.mean(tracks.score_perfect_association[of])),
+    )
+
+
 def _identity(track: np.ndarray, length: np.ndarray, switch: np.ndarray) -> np.ndarray:
     """IS per track from the switch flags of consecutive frame pairs (switch[i]: frames i and i + 1)."""
     same_track = track[1:] == track[:-1]
@@ -97,20 +106,15 @@ class TrackingQuality:
             return float("nan")
         return float(np.mean(tracks.score))
 
-    def by_class(self) -> dict[int, ClassTrackingQuality]:
-        """Challenge thing class -> its tracks' TQ, recall and perfect-association TQ (classes with tracks)."""
+    def breakdown(self) -> tuple[ClassTrackingQuality | None, dict[int, ClassTrackingQuality]]:
+        """All tracks together (None without any; its TQ is compute()'s), and challenge thing class -> its
+        tracks' TQ, recall and perfect-association TQ (classes with tracks)."""
         tracks = self._tracks()
         if tracks is None:
-            return {}
-        out = {}
-        for c in np.unique(tracks.cls):
-            of = tracks.cls == c
-            out[int(c)] = ClassTrackingQuality(
-                tracks=int(of.sum()), frames=int(tracks.length[of].sum()), matched=int(tracks.matched[of].sum()),
-                tq=float(np.mean(tracks.score[of])),
-                tq_perfect_association=float(np.mean(tracks.score_perfect_association[of])),
-            )
-        return out
+            return None, {}
+        every = np.ones(tracks.cls.shape[0], dtype=bool)
+        classes = {int(c): _summary(tracks, tracks.cls == c) for c in np.unique(tracks.cls)}
+        return _summary(tracks, every), classes
 
     def _tracks(self) -> _Tracks | None:
         if not self._track_key:
