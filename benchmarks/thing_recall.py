@@ -1,4 +1,4 @@
-"""Where a checkpoint loses thing instances: detection, score, the fusion's overlap filter, its mask.
+"""Where a checkpoint loses thing instances: proposal, detection, class, score, the fusion's overlap filter, its mask.
 
 Each keyframe's triplet is built as training builds it (lptpipe.model.sample.triplet_sample, the [project]
 defaults), the ground truth shrunk to the network's input size as its training targets are, and the network's
@@ -54,8 +54,10 @@ def main() -> None:
             semantic, instance = resize_panoptic(panoptic, model.input_size)
             batch = prepare_image(image, model.normalisation, model.input_size)[None]
             with torch.no_grad():
-                logits, detections = model.detect(batch)
-                recall.add(semantic, instance, detections[0], model.fuse(logits[0], detections[0]))
+                dense, proposals = model.propose(batch)
+                detection = model.roi_heads(dense.pyramid, proposals, dense.semantic_feature, model.input_size)[0]
+                fused = model.fuse(dense.semantic_logits[0], detection)
+            recall.add(semantic, instance, proposals[0], detection, fused)
             triplets += 1
     result = recall.compute()
     names = load_taxonomy().challenge_names
@@ -69,8 +71,15 @@ def main() -> None:
         iou = "-" if math.isnan(row["mask_iou"]) else f"{row['mask_iou']:.2f}"
         print(f"{names[cls]:<22}" + "".join(f"{row[c]:>11}" for c in COUNTS) + f"{iou:>10}")
     print(f"{'all':<22}" + "".join(f"{total[c]:>11}" for c in COUNTS))
+    for cls, row in result.items():
+        if row["mistaken_for"]:
+            given = ", ".join(f"{names[c]} {n}" for c, n in row["mistaken_for"].items())
+            print(f"{names[cls]} located only as: {given}")
     if args.json is not None:
-        classes = {names[c]: row for c, row in result.items()}
+        classes = {
+            names[c]: {**row, "mistaken_for": {names[k]: n for k, n in row["mistaken_for"].items()}}
+            for c, row in result.items()
+        }
         record = {"checkpoint": str(checkpoint), "triplets": triplets, "classes": classes}
         args.json.write_text(json.dumps(record, indent=2, allow_nan=True) + "\n")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -37,12 +38,14 @@ def scene() -> tuple[np.ndarray, np.ndarray]:
 
 def detections() -> dict[str, torch.Tensor]:
     # (box, challenge class, score, mask logit): the car; a false truck beside it; the pedestrian, which the
-    # truck covers (dropped by the overlap filter); the motorcycle with an empty mask (kept, wins nothing).
+    # truck covers (dropped by the overlap filter); the motorcycle with an empty mask (kept, wins nothing); a
+    # barrier on the cone's box (the cone is located, as a barrier, but not boxed).
     rows = [
         ([0, 0, 4, 4], CAR, 0.9, 2.0),
         ([4, 0, 8, 4], 10, 0.8, 2.0),
         ([4, 0, 6, 4], PEDESTRIAN, 0.6, 2.0),
         ([12, 4, 14, 8], MOTORCYCLE, 0.3, -3.0),
+        ([8, 4, 11, 8], BARRIER, 0.2, 2.0),
     ]
     return {
         "boxes": torch.tensor([r[0] for r in rows], dtype=torch.float32),
@@ -60,19 +63,26 @@ def test_each_instance_is_counted_where_it_was_lost():
     fused = PanopticFusion(min_stuff_area=1, reference_size=None)(
         logits, det["boxes"], det["scores"], det["labels"], det["mask_logits"]
     )
-    assert fused.overlap_dropped.tolist() == [False, False, True, False]
+    assert fused.overlap_dropped.tolist() == [False, False, True, False, False]
     recall = ThingRecall(min_pixels=8)
-    recall.add(semantic, instance, det, fused)
+    # Proposals: the car's box, a box over half the pedestrian (IoU 4 / 10), three of the cone's four rows
+    # (IoU 9 / 12).
+    proposals = torch.tensor([[0, 0, 4, 4], [4, 0, 7, 2], [8, 4, 11, 7]], dtype=torch.float32)
+    recall.add(semantic, instance, proposals, det, fused)
     result = recall.compute()
     assert sorted(result) == [CAR, MOTORCYCLE, PEDESTRIAN, CONE]  # the 2-px barrier is not counted
-    row = {cls: [result[cls][c] for c in ("instances", "boxed", "confident", "dropped", "unplaced", "found")]
-           for cls in result}
-    assert row[CAR] == [1, 1, 1, 0, 0, 1]  # found: IoU over labelled pixels
-    assert row[PEDESTRIAN] == [1, 1, 1, 1, 0, 0]
-    assert row[MOTORCYCLE] == [1, 1, 0, 0, 1, 0]
-    assert row[CONE] == [1, 0, 0, 0, 0, 0]
+    columns = ("instances", "proposed", "located", "boxed", "confident", "dropped", "unplaced", "found")
+    row = {cls: [result[cls][c] for c in columns] for cls in result}
+    assert row[CAR] == [1, 1, 1, 1, 1, 0, 0, 1]  # found: IoU over labelled pixels
+    assert row[PEDESTRIAN] == [1, 0, 1, 1, 1, 1, 0, 0]
+    assert row[MOTORCYCLE] == [1, 0, 1, 1, 0, 0, 1, 0]
+    assert row[CONE] == [1, 1, 1, 0, 0, 0, 0, 0]
+    assert result[CONE]["mistaken_for"] == {BARRIER: 1}
+    assert all(result[cls]["mistaken_for"] == {} for cls in (CAR, PEDESTRIAN, MOTORCYCLE))
+    json.dumps(result)  # benchmarks/thing_recall.py --json writes it: plain numbers only
     assert result[CAR]["mask_iou"] == 1.0 and result[PEDESTRIAN]["mask_iou"] == 1.0
     assert result[MOTORCYCLE]["mask_iou"] == 0.0 and math.isnan(result[CONE]["mask_iou"])
     # A second image adds to the counts.
-    recall.add(semantic, instance, det, fused)
+    recall.add(semantic, instance, proposals[:0], det, fused)  # no proposal at all
     assert recall.compute()[PEDESTRIAN]["dropped"] == 2
+    assert recall.compute()[CAR]["proposed"] == 1

@@ -19,7 +19,7 @@ from torch import nn
 from lptpipe.model.anchor_utils import AnchorGenerator
 from lptpipe.model.box_coder import BoxCoder
 from lptpipe.model.config import ModelConfig
-from lptpipe.model.dense import EfficientLPTDense, efficientlpt_dense
+from lptpipe.model.dense import DenseOutput, EfficientLPTDense, efficientlpt_dense
 from lptpipe.model.fusion import PanopticFusion, PanopticFusionResult
 from lptpipe.model.htc import HybridTaskCascade, build_htc
 from lptpipe.model.matcher import MaxIoUMatcher
@@ -109,13 +109,19 @@ class EfficientLPT(nn.Module):
         semantic_logits, detections = self.detect(images)
         return [self._fuse(logits, detection) for logits, detection in zip(semantic_logits, detections, strict=True)]
 
+    def propose(self, images: torch.Tensor) -> tuple[DenseOutput, list[torch.Tensor]]:
+        """In evaluation mode: the dense output and the RPN's test proposals, one (N_i, 4) tensor per image, best
+        first. detect() runs the cascade on them; diagnosis reads them (benchmarks/thing_recall.py)."""
+        self._check_images(images)
+        dense = self.dense(images)
+        proposals, _ = self.rpn(dense.pyramid, tuple(images.shape[-2:]))
+        return dense, proposals
+
     def detect(self, images: torch.Tensor) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
         """What the fusion takes, in evaluation mode: semantic logits (B, T + S, h, w) and per image the
         cascade's detections (boxes, scores, labels, mask_logits). forward() fuses them; diagnosis reads them."""
-        self._check_images(images)
+        dense, proposals = self.propose(images)
         image_size = tuple(images.shape[-2:])
-        dense = self.dense(images)
-        proposals, _ = self.rpn(dense.pyramid, image_size)
         return dense.semantic_logits, self.roi_heads(dense.pyramid, proposals, dense.semantic_feature, image_size)
 
     def _losses(self, dense, image_size: tuple[int, int], targets: Sequence[TrainingTarget] | None):

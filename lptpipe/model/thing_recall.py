@@ -2,7 +2,10 @@
 
 For every ground-truth thing instance with at least min_pixels labelled pixels at the input size (the training
 targets' resize_panoptic labels), per challenge class:
-- boxed: a detection of its class overlaps its box (the box around its pixels) with IoU > 0.5, at any score;
+- proposed: one of the RPN's test proposals overlaps its box (the box around its pixels) with IoU > 0.5;
+- located: a detection of any class overlaps its box with IoU > 0.5, at any score;
+  where none of its own class does, the class of the best-overlapping one is counted in mistaken_for;
+- boxed: a detection of its class overlaps its box with IoU > 0.5, at any score;
 - confident: such a detection scores >= 0.5;
 - dropped: the best-overlapping such detection was removed by the fusion's overlap filter;
 - unplaced: it passed the filter but won no pixel in the fusion's argmax;
@@ -15,7 +18,7 @@ Each image is added with ThingRecall.add and the figures read with compute, as t
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import Counter, defaultdict
 
 import numpy as np
 import torch
@@ -23,7 +26,7 @@ import torch
 from lptpipe.model.box_ops import box_iou
 from lptpipe.model.fusion import PanopticFusionResult, box_pixel_range, paste_mask
 
-COUNTS = ("instances", "boxed", "confident", "dropped", "unplaced", "found")
+COUNTS = ("instances", "proposed", "located", "boxed", "confident", "dropped", "unplaced", "found")
 MATCH_IOU = 0.5
 CONFIDENT_SCORE = 0.5
 
@@ -47,21 +50,25 @@ class ThingRecall:
         self.mask_thresh = float(mask_thresh)
         self.counts: dict[int, dict[str, int]] = defaultdict(lambda: dict.fromkeys(COUNTS, 0))
         self.mask_ious: dict[int, list[float]] = defaultdict(list)
+        self.mistaken_for: dict[int, Counter[int]] = defaultdict(Counter)
 
     def add(
         self,
         semantic: np.ndarray,
         instance: np.ndarray,
+        proposals: torch.Tensor,
         detection: dict[str, torch.Tensor],
         fused: PanopticFusionResult,
     ) -> None:
         """One image: its ground truth at the input size (challenge classes, instance ids, both (h, w)), the
-        network's detections (EfficientLPT.detect) and their fusion (EfficientLPT.fuse)."""
+        RPN's proposals (EfficientLPT.propose), the cascade's detections from them (EfficientLPT.detect) and
+        their fusion (EfficientLPT.fuse)."""
         semantic = np.asarray(semantic)
         instance = np.asarray(instance)
         image_size = (int(semantic.shape[0]), int(semantic.shape[1]))
         labelled = semantic > 0
         boxes = detection["boxes"].float().cpu().reshape(-1, 4)
+        proposals = proposals.float().cpu().reshape(-1, 4)
         scores = detection["scores"].float().cpu().numpy()
         classes = detection["labels"].cpu().numpy() + 1
         dropped = fused.overlap_dropped.cpu().numpy()
@@ -77,8 +84,14 @@ class ThingRecall:
             counts["instances"] += 1
             rows, cols = np.nonzero(pixels)
             gt_box = torch.tensor([[cols.min(), rows.min(), cols.max() + 1, rows.max() + 1]], dtype=torch.float32)
+            counts["proposed"] += bool(len(proposals) and box_iou(gt_box, proposals).max() > MATCH_IOU)
+            all_ious = box_iou(gt_box, boxes)[0].numpy()
+            located = bool(len(all_ious) > 0 and all_ious.max() > MATCH_IOU)
+            counts["located"] += located
             same = np.flatnonzero(classes == cls)
-            ious = box_iou(gt_box, boxes[same])[0].numpy()
+            ious = all_ious[same]
+            if located and not (len(same) and ious.max() > MATCH_IOU):
+                self.mistaken_for[cls][int(classes[all_ious.argmax()])] += 1
             if len(same) and ious.max() > MATCH_IOU:
                 counts["boxed"] += 1
                 counts["confident"] += bool(((ious > MATCH_IOU) & (scores[same] >= CONFIDENT_SCORE)).any())
@@ -103,9 +116,14 @@ class ThingRecall:
         return False
 
     def compute(self) -> dict[int, dict[str, float]]:
-        """Per challenge class: the counts of COUNTS and mask_iou (the median, NaN where nothing was boxed)."""
+        """Per challenge class: the counts of COUNTS, mask_iou (the median, NaN where nothing was boxed) and
+        mistaken_for ({class given: instances}, most frequent first)."""
         out = {}
         for cls in sorted(self.counts):
             ious = self.mask_ious.get(cls, [])
-            out[cls] = {**self.counts[cls], "mask_iou": float(np.median(ious)) if ious else float("nan")}
+            out[cls] = {
+                **self.counts[cls],
+                "mask_iou": float(np.median(ious)) if ious else float("nan"),
+                "mistaken_for": dict(self.mistaken_for[cls].most_common()),
+            }
         return out
