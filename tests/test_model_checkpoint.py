@@ -191,3 +191,15 @@ def test_other_or_broken_configs(model, saved, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"differs from the expected 'efficientlpt-lite': fpn_channels: 64 vs 96"):
         load_checkpoint(saved, expected_config=other)
     assert load_checkpoint(saved, expected_config=model.config).config == model.config
+    # retune=True: an assignment threshold may differ (the network is built with the expected one and keeps every
+    # weight); a width may not.
+    retuned = dataclasses.replace(model.config, rpn=dataclasses.replace(model.config.rpn, pos_iou_thresh=0.5))
+    with pytest.raises(ConfigError, match=r"rpn.pos_iou_thresh: 0.7 vs 0.5"):
+        load_checkpoint(saved, expected_config=retuned)
+    loaded = load_checkpoint(saved, expected_config=retuned, retune=True)
+    assert loaded.config == retuned and loaded.rpn.matcher.pos_thresh == 0.5
+    original = dict(load_checkpoint(saved).state_dict())
+    for name, value in loaded.state_dict().items():
+        assert torch.equal(value, original[name]), name
+    with pytest.raises(ConfigError, match=r"fpn_channels: 64 vs 96"):
+        load_checkpoint(saved, expected_config=dataclasses.replace(retuned, fpn_channels=96), retune=True)

@@ -330,6 +330,18 @@ def test_init_from_a_trained_checkpoint(tmp_path, mini_root, tiny_config):
     with pytest.raises(ConfigError, match=r"differs from the run's .*input_height: 32 vs 64"):
         resolve(options(tmp_path / "a", mini_root, tiny_config, init_from=donor_path,
                         overrides=(*FAST, "model.input_height=64")))
+    # A field that only chooses targets, samples or test-time selection may change: the run trains with it.
+    messages = []
+    retuned, _ = resolve(options(tmp_path / "retuned", mini_root, tiny_config, iters=1, init_from=donor_path,
+                                 overrides=(*FAST, "model.rpn.pos_iou_thresh=0.5")), echo=messages.append)
+    assert retuned.model_config == dataclasses.replace(
+        donor.config, rpn=dataclasses.replace(donor.config.rpn, pos_iou_thresh=0.5))
+    assert any("retunes" in m and "rpn.pos_iou_thresh: 0.7 vs 0.5" in m for m in messages)
+    run_training(dataclasses.replace(retuned, echo=messages.append), resume=False)
+    assert load_checkpoint(tmp_path / "retuned" / "model.safetensors").config == retuned.model_config
+    with pytest.raises(ConfigError, match=r"differs from the run's .*anchors.scales: \[.*\] vs \[4.0\]"):
+        resolve(options(tmp_path / "a", mini_root, tiny_config, init_from=donor_path,
+                        overrides=(*FAST, "model.anchors.scales=[4.0]", "model.rpn.pos_iou_thresh=0.5")))
 
 
 def test_errors_are_clear(tmp_path, mini_root, tiny_config):

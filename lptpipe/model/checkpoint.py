@@ -112,19 +112,55 @@ def read_checkpoint_config(path: str | Path) -> tuple[ModelConfig, Normalisation
         raise ConfigError(f"{path}: {e}") from None
 
 
+# Fields that choose training targets, samples and losses or test-time selection, not what a weight computes: a
+# run started --init-from a checkpoint may change them (e.g. refit the RPN's anchor assignment to the objects' sizes)
+# and keep every weight. Widths, anchors, RoI levels and the cascade's delta scales are not among them.
+RETUNABLE_FIELDS = frozenset(
+    {f"semantic_head.{k}" for k in ("ohem_fraction", "loss_weight")}
+    | {
+        f"rpn.{k}"
+        for k in (
+            "pre_nms_top_n_train", "post_nms_top_n_train", "pre_nms_top_n_test", "post_nms_top_n_test",
+            "nms_thresh", "min_size", "batch_size_per_image", "positive_fraction", "pos_iou_thresh",
+            "neg_iou_thresh", "min_pos_iou", "smooth_l1_beta",
+        )
+    }
+    | {
+        f"htc.{k}"
+        for k in (
+            "stage_iou_thresholds", "stage_loss_weights", "rois_per_image", "positive_fraction", "score_thresh",
+            "nms_thresh", "detections_per_image",
+        )
+    }
+    | {
+        f"fusion.{k}"
+        for k in (
+            "score_thresh", "overlap_thresh", "min_stuff_area", "reference_height", "reference_width",
+            "mask_thresh", "confine_to_box",
+        )
+    }
+)
+
+
+def _flat(d: Mapping, prefix: str = "") -> dict[str, object]:
+    out = {}
+    for key, value in d.items():
+        if isinstance(value, Mapping):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
 def config_differences(a: ModelConfig, b: ModelConfig) -> list[str]:
     """'field: a vs b' for every field (dotted) where two configs differ."""
-    def flat(d: Mapping, prefix: str = "") -> dict[str, object]:
-        out = {}
-        for key, value in d.items():
-            if isinstance(value, Mapping):
-                out.update(flat(value, f"{prefix}{key}."))
-            else:
-                out[f"{prefix}{key}"] = value
-        return out
-
-    fa, fb = flat(a.to_dict()), flat(b.to_dict())
+    fa, fb = _flat(a.to_dict()), _flat(b.to_dict())
     return [f"{k}: {fa.get(k)!r} vs {fb.get(k)!r}" for k in sorted(set(fa) | set(fb)) if fa.get(k) != fb.get(k)]
+
+
+def weight_differences(a: ModelConfig, b: ModelConfig) -> list[str]:
+    """config_differences outside RETUNABLE_FIELDS: those that make a's weights mean something else in b."""
+    return [d for d in config_differences(a, b) if d.split(":", 1)[0] not in RETUNABLE_FIELDS]
 
 
 def _listing(names: list[str]) -> str:
@@ -153,18 +189,27 @@ def _check_tensors(path: Path, model: EfficientLPT) -> None:
 
 
 def load_checkpoint(
-    path: str | Path, *, device: str | torch.device = "cpu", expected_config: ModelConfig | None = None
+    path: str | Path,
+    *,
+    device: str | torch.device = "cpu",
+    expected_config: ModelConfig | None = None,
+    retune: bool = False,
 ) -> EfficientLPT:
     """The network a checkpoint describes, with its weights, on `device`, in eval mode.
 
     expected_config: when given, the stored config must equal it (ConfigError listing the differing fields).
+    retune: the stored config may also differ from expected_config in RETUNABLE_FIELDS; the network is then built
+    with expected_config and the checkpoint's weights.
     The caller's torch RNG state is left as it was (building the network draws random initial weights).
     """
     path = Path(path)
     config, normalisation = read_checkpoint_config(path)
     if expected_config is not None and config != expected_config:
-        raise ConfigError(f"{path}: the checkpoint's config {config.name!r} differs from the expected "
-                          f"{expected_config.name!r}: " + "; ".join(config_differences(config, expected_config)))
+        differences = (weight_differences if retune else config_differences)(config, expected_config)
+        if differences:
+            raise ConfigError(f"{path}: the checkpoint's config {config.name!r} differs from the expected "
+                              f"{expected_config.name!r}: " + "; ".join(differences))
+        config = expected_config
     with torch.random.fork_rng(devices=[]):
         model = build_efficientlpt(config, normalisation)
     _check_tensors(path, model)

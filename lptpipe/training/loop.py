@@ -171,7 +171,7 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
         imagenet_info = None
         if setup.init_from is not None:
             # The weights were learnt on inputs normalised by the checkpoint's statistics: keep them.
-            model = load_checkpoint(setup.init_from, expected_config=setup.model_config).train()
+            model = load_checkpoint(setup.init_from, expected_config=setup.model_config, retune=True).train()
             normalisation, stats_info = model.normalisation, None
             setup.echo(f"initialised from {setup.init_from}: every weight and its input normalisation")
         else:

@@ -73,7 +73,7 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
     """The run to do and whether it resumes; every user error is raised here, before any training."""
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.geometry.projection import ProjectionParams
-    from lptpipe.model.checkpoint import config_differences, read_checkpoint_config
+    from lptpipe.model.checkpoint import config_differences, read_checkpoint_config, weight_differences
     from lptpipe.model.config import ModelConfig, load_model_config
     from lptpipe.training.checkpointing import sha256 as ckpt_sha256
     from lptpipe.training.data import TripletDataset, split_samples
@@ -136,11 +136,14 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
 
     if init_from is not None and not resume:
         stored, _ = read_checkpoint_config(options.init_from)
-        if stored != model_config:
+        if weight_differences(stored, model_config):
             raise ConfigError(
                 f"{options.init_from}: --init-from checkpoint is a {stored.name!r} network that differs from the "
-                f"run's {model_config.name!r}: " + "; ".join(config_differences(stored, model_config))
+                f"run's {model_config.name!r}: " + "; ".join(weight_differences(stored, model_config))
             )
+        retuned = config_differences(stored, model_config)
+        if retuned:
+            echo(f"{options.init_from}: the run retunes (the weights mean the same): " + "; ".join(retuned))
 
     resolve_device(options.device)
     reader = NuScenesReader(data, version)
