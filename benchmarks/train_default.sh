@@ -22,6 +22,8 @@
 #   ITERS []                            override the protocol's 2500 iterations (short checks)
 #   BATCH []                            override the protocol's batch of 4 (e.g. 16 on a GPU)
 #   LR_STEPS []                         override the lr steps [1600, 2200] (give them with ITERS), e.g. 32000,44000
+#   SETS []                             the first run's own --set overrides, KEY=VALUE+KEY=VALUE, e.g.
+#                                       model.rpn.pos_iou_thresh=0.5 (benchmarks/RESULTS.md, "RPN positives")
 #   CYCLES ["1800:1150,1580 1800:1150,1580 1200:770,1055 800:512,704 1400:896,1232
 #                                       1500:960,1320:model.rpn.pos_iou_thresh=0.5"]
 #                                       the cycles after the first, each ITERATIONS:LR_STEPS (the steps at 64 %
@@ -44,13 +46,21 @@ WORKERS=${WORKERS:-1}
 ITERS=${ITERS:-}
 BATCH=${BATCH:-}
 LR_STEPS=${LR_STEPS:-}
+SETS=${SETS:-}
 DEVICE=${DEVICE:-cpu}
 CYCLES=${CYCLES-1800:1150,1580 1800:1150,1580 1200:770,1055 800:512,704 1400:896,1232 1500:960,1320:model.rpn.pos_iou_thresh=0.5}
 INSTALL=${INSTALL:-1}
 PYTHON=${PYTHON:-python}
 lptpipe() { "$PYTHON" -m lptpipe.cli "$@"; }
+# add_sets ARRAY "KEY=VALUE+KEY=VALUE": appends --set KEY=VALUE for each to the array named ARRAY.
+add_sets() {
+  local -n into=$1
+  local list item
+  IFS=+ read -r -a list <<< "$2"
+  for item in "${list[@]}"; do into+=(--set "$item"); done
+}
 
-SUFFIX="${ITERS:+-$ITERS}${BATCH:+-b$BATCH}"
+SUFFIX="${ITERS:+-$ITERS}${BATCH:+-b$BATCH}${SETS:+-$(printf %s "$SETS" | tr -c 'A-Za-z0-9._-' _)}"
 RUN="$WORK/run$SUFFIX"
 ASSET=lptpipe/assets/efficientlpt-lite.safetensors
 mkdir -p "$WORK"
@@ -67,6 +77,7 @@ iters=()
 if [ -n "$ITERS" ]; then iters=(--iters "$ITERS"); fi
 if [ -n "$BATCH" ]; then iters+=(--batch-size "$BATCH"); fi
 if [ -n "$LR_STEPS" ]; then iters+=(--set "training.lr_steps=[$LR_STEPS]"); fi
+if [ -n "$SETS" ]; then add_sets iters "$SETS"; fi
 time lptpipe train --data "$WORK/trainval" --version v1.0-trainval --split train --config efficientlpt-lite \
   --out "$RUN" --threads "$THREADS" --workers "$WORKERS" --device "$DEVICE" "${iters[@]}" "${resume[@]}"
 MODEL="$RUN/model.safetensors"
@@ -79,8 +90,7 @@ for spec in $CYCLES; do
   cycle_steps=${spec#*:}
   cycle_sets=()
   if [ "${cycle_steps#*:}" != "$cycle_steps" ]; then
-    IFS=+ read -r -a overrides <<< "${cycle_steps#*:}"
-    for override in "${overrides[@]}"; do cycle_sets+=(--set "$override"); done
+    add_sets cycle_sets "${cycle_steps#*:}"
     cycle_steps=${cycle_steps%%:*}
   fi
   if [ -z "$cycle_iters" ] || [ "$cycle_steps" = "$spec" ] || [ -z "$cycle_steps" ]; then
