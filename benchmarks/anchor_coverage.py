@@ -89,19 +89,19 @@ def main() -> None:
     header = f"{'class':<22}{'instances':>10}{'h x w':>9}{'best IoU':>9}"
     header += "".join(f"{f'pos {t}: mean':>14}{'none':>6}" for t in thresholds)
     print(header)
+
+    def line(name: str, a: np.ndarray, size: str) -> str:
+        positives = "".join(f"{a[:, 3 + i].mean():>14.1f}{(a[:, 3 + i] == 0).mean():>6.2f}"
+                            for i in range(len(thresholds)))
+        return f"{name:<22}{len(a):>10}{size:>9}{np.median(a[:, 2]):>9.2f}" + positives
+
     every = []
     for cls in sorted(rows):
         a = np.array(rows[cls], dtype=np.float64)
         every.append(a)
-        line = f"{names[cls]:<22}{len(a):>10}{f'{np.median(a[:, 0]):.0f} x {np.median(a[:, 1]):.0f}':>9}"
-        line += f"{np.median(a[:, 2]):>9.2f}"
-        line += "".join(f"{a[:, 3 + i].mean():>14.1f}{(a[:, 3 + i] == 0).mean():>6.2f}" for i in range(len(thresholds)))
-        print(line)
+        print(line(names[cls], a, f"{np.median(a[:, 0]):.0f} x {np.median(a[:, 1]):.0f}"))
     if every:
-        a = np.concatenate(every)
-        line = f"{'all':<22}{len(a):>10}{'':>9}{np.median(a[:, 2]):>9.2f}"
-        line += "".join(f"{a[:, 3 + i].mean():>14.1f}{(a[:, 3 + i] == 0).mean():>6.2f}" for i in range(len(thresholds)))
-        print(line)
+        print(line("all", np.concatenate(every), ""))
 
 
 if __name__ == "__main__":

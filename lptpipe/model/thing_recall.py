@@ -90,9 +90,10 @@ class ThingRecall:
             counts["located"] += located
             same = np.flatnonzero(classes == cls)
             ious = all_ious[same]
-            if located and not (len(same) and ious.max() > MATCH_IOU):
+            boxed = bool(len(same) and ious.max() > MATCH_IOU)
+            if located and not boxed:
                 self.mistaken_for[cls][int(classes[all_ious.argmax()])] += 1
-            if len(same) and ious.max() > MATCH_IOU:
+            if boxed:
                 counts["boxed"] += 1
                 counts["confident"] += bool(((ious > MATCH_IOU) & (scores[same] >= CONFIDENT_SCORE)).any())
                 best = int(same[ious.argmax()])

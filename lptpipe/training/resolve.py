@@ -136,10 +136,11 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
 
     if init_from is not None and not resume:
         stored, _ = read_checkpoint_config(options.init_from)
-        if weight_differences(stored, model_config):
+        blocking = weight_differences(stored, model_config)
+        if blocking:
             raise ConfigError(
                 f"{options.init_from}: --init-from checkpoint is a {stored.name!r} network that differs from the "
-                f"run's {model_config.name!r}: " + "; ".join(weight_differences(stored, model_config))
+                f"run's {model_config.name!r}: " + "; ".join(blocking)
             )
         retuned = config_differences(stored, model_config)
         if retuned:
