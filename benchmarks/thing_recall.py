@@ -6,7 +6,7 @@ detections and fusion are read apart (EfficientLPT.detect / fuse); lptpipe.model
 column counts.
 
     python benchmarks/thing_recall.py --data D [--version v1.0-mini] [--split mini_val] [--checkpoint C]
-        [--every 4] [--min-pixels 8] [--json out.json]
+        [--every 4] [--min-pixels 8] [--range-gate 0.5 [--fill-width 1.5]] [--json out.json]
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.inference.model_backend import resolve_checkpoint
 from lptpipe.model.checkpoint import load_checkpoint
 from lptpipe.model.preprocess import prepare_image, resize_panoptic
+from lptpipe.model.range_gate import input_ranges
 from lptpipe.model.sample import triplet_sample
 from lptpipe.model.thing_recall import COUNTS, ThingRecall
 from lptpipe.pipeline.params import load_stage_defaults
@@ -37,12 +38,17 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None, help="default: the shipped model")
     parser.add_argument("--every", type=int, default=1, help="every n-th keyframe of each scene")
     parser.add_argument("--min-pixels", type=int, default=8, help="instances smaller at the input size are skipped")
+    parser.add_argument("--range-gate", type=float, default=0.0,
+                        help="the fusion's range gate in metres, as infer.range_gate (0: off)")
+    parser.add_argument("--fill-width", type=float, default=1.5, help="as infer.range_gate_fill_width")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     checkpoint = resolve_checkpoint(args.checkpoint)
     model = load_checkpoint(checkpoint, device="cpu").eval()
+    model.fusion.range_gate = args.range_gate
+    model.fusion.range_gate_fill_width = args.fill_width
     reader = NuScenesReader(args.data, args.version)
     projection = ProjectionParams.from_mapping(load_stage_defaults()["project"])
     recall = ThingRecall(min_pixels=args.min_pixels, mask_thresh=model.fusion.mask_thresh)
@@ -56,13 +62,15 @@ def main() -> None:
             with torch.no_grad():
                 dense, proposals = model.propose(batch)
                 detection = model.roi_heads(dense.pyramid, proposals, dense.semantic_feature, model.input_size)[0]
-                fused = model.fuse(dense.semantic_logits[0], detection)
+                ranges = input_ranges(image, model.input_size) if args.range_gate > 0 else None
+                fused = model.fuse(dense.semantic_logits[0], detection, ranges)
             recall.add(semantic, instance, proposals[0], detection, fused)
             triplets += 1
     result = recall.compute()
     names = load_taxonomy().challenge_names
     print(f"{checkpoint.name} on {args.version} {args.split}: {triplets} triplets, input "
-          f"{model.input_size[0]} x {model.input_size[1]}, instances of >= {args.min_pixels} px")
+          f"{model.input_size[0]} x {model.input_size[1]}, instances of >= {args.min_pixels} px"
+          + (f", range gate {args.range_gate} m (fill below {args.fill_width} m)" if args.range_gate > 0 else ""))
     print(f"{'class':<22}" + "".join(f"{c:>11}" for c in COUNTS) + f"{'mask_iou':>10}")
     total = dict.fromkeys(COUNTS, 0)
     for cls, row in result.items():
@@ -80,7 +88,8 @@ def main() -> None:
             names[c]: {**row, "mistaken_for": {names[k]: n for k, n in row["mistaken_for"].items()}}
             for c, row in result.items()
         }
-        record = {"checkpoint": str(checkpoint), "triplets": triplets, "classes": classes}
+        record = {"checkpoint": str(checkpoint), "triplets": triplets, "range_gate": args.range_gate,
+                  "fill_width": args.fill_width, "classes": classes}
         args.json.write_text(json.dumps(record, indent=2, allow_nan=True) + "\n")
 
 

@@ -67,6 +67,18 @@ def fusion_overrides(params: Mapping[str, Any]) -> dict[str, float]:
     return out
 
 
+def range_gate(params: Mapping[str, Any]) -> dict[str, float]:
+    """infer.range_gate and infer.range_gate_fill_width, metres >= 0 (range_gate 0: the network's own masks), as
+    PanopticFusion's range_gate and range_gate_fill_width; ConfigError otherwise."""
+    out = {}
+    for key in ("range_gate", "range_gate_fill_width"):
+        value = params[key]
+        if isinstance(value, bool) or not isinstance(value, int | float) or not 0.0 <= value < float("inf"):
+            raise ConfigError(f"infer.{key} must be a length in metres >= 0, got {value!r}")
+        out[key] = float(value)
+    return out
+
+
 def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> InferenceBackend:
     if backend_name(params) == "oracle":
         return OracleBackend(seed=int(params["seed"]), input_size=check_input_size(params["oracle_input_size"]))
@@ -77,6 +89,7 @@ def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> Inf
         device=str(params["device"]),
         autocast=bool(params["autocast"]),
         fusion=fusion_overrides(params),
+        range_gate=range_gate(params),
     )
 
 
@@ -90,6 +103,7 @@ def check_params(params: Mapping[str, Any]) -> None:
         raise ConfigError(f"infer.batch_size must be at least 1, got {batch_size!r}")
     check_input_size(params["oracle_input_size"])
     fusion_overrides(params)  # the oracle ignores them, but a value out of range is wrong on any backend
+    range_gate(params)
     if backend == "model":
         from lptpipe.inference.model_backend import parse_device
 

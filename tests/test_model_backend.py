@@ -215,6 +215,26 @@ def test_model_backend_through_the_pipeline(mini_root: Path, samples, checkpoint
     assert rerun.ok and rerun.scene(SCENE).statuses()["infer"] == "ran"
     assert rerun.scene(SCENE).statuses()["project"] == "skipped"
     check_infer_output(first, samples)
+    gated = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=(SCENE,), checkpoint=str(checkpoint),
+                        overrides=("infer.backend=model", "infer.fusion_overlap_thresh=1", "infer.range_gate=0.5"))
+    rerun = execute(first, gated, show_progress=False)
+    assert rerun.ok and rerun.scene(SCENE).statuses()["infer"] == "ran"
+    check_infer_output(first, samples)
+
+
+def test_the_range_gate_redraws_masks_for_a_run(samples, checkpoint: Path) -> None:
+    batch = triplet_inputs(samples, [1, 4])
+    default = ModelBackend.from_checkpoint(str(checkpoint), fusion={"overlap_thresh": 1.0})
+    gated = ModelBackend.from_checkpoint(str(checkpoint), fusion={"overlap_thresh": 1.0},
+                                         range_gate={"range_gate": 0.5, "range_gate_fill_width": 1.5})
+    assert default.model.fusion.range_gate == 0.0 and gated.model.fusion.range_gate == 0.5
+    plain, first, second = default.infer(batch), gated.infer(batch), gated.infer(batch)
+    for a, b in zip(first, second, strict=True):
+        assert np.array_equal(a.semantic, b.semantic) and np.array_equal(a.instance, b.instance)
+    assert any(not np.array_equal(a.instance, b.instance) for a, b in zip(plain, first, strict=True))
+    assert sum(p.num_instances for p in first) > 0
+    with pytest.raises(ValueError, match="unknown range gate setting 'depth'"):
+        ModelBackend.from_checkpoint(str(checkpoint), range_gate={"depth": 1.0})
 
 
 def test_fusion_constants_can_be_replaced_for_a_run(samples, checkpoint: Path) -> None:

@@ -135,6 +135,8 @@ def test_the_default_parameters_pass_every_stage_check():
         ("infer.fusion_overlap_thresh=1.5", "infer.fusion_overlap_thresh must be [] (the checkpoint's) or one value "
                                             "in [0, 1], got [1.5]"),
         ("infer.fusion_score_thresh=[0.1,0.2]", "infer.fusion_score_thresh must be [] (the checkpoint's) or one value"),
+        ("infer.range_gate=-0.5", "infer.range_gate must be a length in metres >= 0, got -0.5"),
+        ("infer.range_gate_fill_width=-1", "infer.range_gate_fill_width must be a length in metres >= 0, got -1.0"),
         ("infer.oracle_input_size=[64,1024.5]", "infer.oracle_input_size must be [] (the native size) or [height, "
                                                 "width] of positive ints, got [64, 1024.5]"),
     ],

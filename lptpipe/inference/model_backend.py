@@ -26,6 +26,7 @@ from lptpipe.inference.panoptic import PanopticImage
 from lptpipe.model.checkpoint import load_checkpoint
 from lptpipe.model.efficientlpt import EfficientLPT, PanopticPrediction
 from lptpipe.model.preprocess import panoptic_to_native, prepare_image
+from lptpipe.model.range_gate import input_ranges
 
 DEFAULT_CHECKPOINT = Path(lptpipe.__file__).resolve().parent / "assets" / "efficientlpt-lite.safetensors"
 
@@ -104,13 +105,19 @@ class ModelBackend:
         device: str = "cpu",
         autocast: bool = False,
         fusion: Mapping[str, float] | None = None,
+        range_gate: Mapping[str, float] | None = None,
     ) -> ModelBackend:
         """fusion: panoptic fusion constants that replace the checkpoint's for this run (stages/infer.py
-        fusion_overrides reads them from the stage parameters)."""
+        fusion_overrides reads them from the stage parameters); range_gate: PanopticFusion's range_gate and
+        range_gate_fill_width (metres; range_gate 0, the default: the network's own masks)."""
         checkpoint = resolve_checkpoint(path)
         target = check_device(device, autocast)  # before loading, so a bad setting fails fast
         model = load_checkpoint(checkpoint, device=target)
         for name, value in (fusion or {}).items():
+            setattr(model.fusion, name, float(value))
+        for name, value in (range_gate or {}).items():
+            if name not in ("range_gate", "range_gate_fill_width"):
+                raise ValueError(f"unknown range gate setting {name!r}")
             setattr(model.fusion, name, float(value))
         return cls(model, checkpoint, target, autocast)
 
@@ -127,7 +134,10 @@ class ModelBackend:
         images = torch.stack(
             [prepare_image(item.image, model.normalisation, model.input_size) for item in batch]
         ).to(self.device)
+        ranges = None
+        if model.fusion.range_gate > 0:
+            ranges = torch.stack([input_ranges(item.image, model.input_size) for item in batch]).to(self.device)
         precision = torch.autocast("cuda", dtype=torch.bfloat16) if self.autocast else contextlib.nullcontext()
         with torch.no_grad(), precision:
-            predictions = model(images)
+            predictions = model(images, ranges=ranges)
         return [prediction_to_native(p, item.image) for p, item in zip(predictions, batch, strict=True)]

@@ -101,13 +101,24 @@ class EfficientLPT(nn.Module):
             raise ValueError(f"expected images (B, {self.dense.in_channels}, h, w), got {tuple(images.shape)}")
 
     def forward(
-        self, images: torch.Tensor, targets: Sequence[TrainingTarget] | None = None
+        self,
+        images: torch.Tensor,
+        targets: Sequence[TrainingTarget] | None = None,
+        ranges: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor] | list[PanopticPrediction]:
+        """Training: the losses for targets. Evaluation: one prediction per image; ranges (B, h, w), the images'
+        ranges at the input size (range_gate.input_ranges), are needed where the fusion gates masks by range."""
         if self.training:
             self._check_images(images)
             return self._losses(self.dense(images), tuple(images.shape[-2:]), targets)
         semantic_logits, detections = self.detect(images)
-        return [self._fuse(logits, detection) for logits, detection in zip(semantic_logits, detections, strict=True)]
+        if ranges is not None and ranges.shape[0] != images.shape[0]:
+            raise ValueError(f"{ranges.shape[0]} range images for a batch of {images.shape[0]} images")
+        per_image = [None] * len(detections) if ranges is None else list(ranges)
+        return [
+            self._fuse(logits, detection, image_ranges)
+            for logits, detection, image_ranges in zip(semantic_logits, detections, per_image, strict=True)
+        ]
 
     def propose(self, images: torch.Tensor) -> tuple[DenseOutput, list[torch.Tensor]]:
         """In evaluation mode: the dense output and the RPN's test proposals, one (N_i, 4) tensor per image, best
@@ -147,18 +158,24 @@ class EfficientLPT(nn.Module):
         losses.update(self.roi_heads(dense.pyramid, proposals, dense.semantic_feature, image_size, instances))
         return losses
 
-    def fuse(self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor]) -> PanopticFusionResult:
-        """The panoptic fusion of one image's semantic logits (T + S, h, w) and detections (from detect())."""
+    def fuse(
+        self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor], ranges: torch.Tensor | None = None
+    ) -> PanopticFusionResult:
+        """The panoptic fusion of one image's semantic logits (T + S, h, w) and detections (from detect());
+        ranges (h, w) where the fusion gates masks by range (PanopticFusion.range_gate)."""
         return self.fusion(
             semantic_logits.float(),
             detection["boxes"].float(),
             detection["scores"].float(),
             detection["labels"],
             detection["mask_logits"].float(),
+            ranges,
         )
 
-    def _fuse(self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor]) -> PanopticPrediction:
-        fused = self.fuse(semantic_logits, detection)
+    def _fuse(
+        self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor], ranges: torch.Tensor | None
+    ) -> PanopticPrediction:
+        fused = self.fuse(semantic_logits, detection, ranges)
         return PanopticPrediction(
             semantic=fused.semantic,
             instance=fused.instance,

@@ -7,7 +7,8 @@ logit of the mean of the three stages' sigmoids, docs/DESIGN.md).
 1. Detections with score >= score_thresh are visited by descending score (ties: detection order).
 2. Each mask-logit map is pasted into its box: the pixels whose centres lie in [x1, x2) x [y1, y2) sample it
    bilinearly (grid_sample, align_corners=False, border values at the edge cells); the pasted logit is 0
-   outside the box.
+   outside the box. With range_gate > 0 (not EfficientLPT's; lptpipe.model.range_gate) the pasted logits are
+   then redrawn from the range image inside the box, and steps 3-5 use the redrawn ones.
 3. Overlap filter: m = sigmoid(pasted) > mask_thresh inside the box. If |m & occupied| / |m| > overlap_thresh
    the detection is dropped, otherwise occupied |= m. The occupied map serves only this test. An empty m gives
    0 / 0 = NaN in the released code, which never exceeds the threshold: the detection is kept (kept here too,
@@ -33,6 +34,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from lptpipe.model.range_gate import gate_mask_logits
 
 ML_A_SCALE = 4.0
 
@@ -97,7 +100,7 @@ def paste_mask(
 
 
 class PanopticFusion(nn.Module):
-    """forward(semantic_logits, boxes, scores, labels, mask_logits) -> PanopticFusionResult.
+    """forward(semantic_logits, boxes, scores, labels, mask_logits, ranges=None) -> PanopticFusionResult.
 
         semantic_logits: (T + S, H, W) at the input resolution.
         boxes (D, 4) [x1, y1, x2, y2] in those pixels, scores (D,), labels (D,) int64 thing index 0..T-1,
@@ -108,6 +111,10 @@ class PanopticFusion(nn.Module):
         score_thresh, overlap_thresh, mask_thresh: EfficientLPS's 0.0, 0.1, 0.5.
         min_stuff_area, reference_size: 4096 px at (256, 4096), scaled by H * W / (256 * 4096).
         confine_to_box: keep each instance's FL inside its box (False: the released behaviour).
+        range_gate: the range gate's least depth tolerance in metres (lptpipe.model.range_gate); 0 leaves the
+            masks as the network draws them (the method's fusion). forward then needs ranges (h, w), NaN
+            where no point (range_gate.input_ranges).
+        range_gate_fill_width: objects narrower than this (metres) get masks drawn from the range alone.
     """
 
     def __init__(
@@ -120,6 +127,8 @@ class PanopticFusion(nn.Module):
         reference_size: Sequence[int] | None = (256, 4096),
         mask_thresh: float = 0.5,
         confine_to_box: bool = False,
+        range_gate: float = 0.0,
+        range_gate_fill_width: float = 1.5,
     ) -> None:
         super().__init__()
         if num_thing_classes <= 0 or num_stuff_classes <= 0:
@@ -132,6 +141,11 @@ class PanopticFusion(nn.Module):
         self.reference_size = None if reference_size is None else (int(reference_size[0]), int(reference_size[1]))
         self.mask_thresh = float(mask_thresh)
         self.confine_to_box = bool(confine_to_box)
+        self.range_gate = float(range_gate)
+        self.range_gate_fill_width = float(range_gate_fill_width)
+        for name, value in (("range_gate", self.range_gate), ("range_gate_fill_width", self.range_gate_fill_width)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be >= 0 metres, got {value!r}")
 
     def stuff_area_threshold(self, image_size: Sequence[int]) -> float:
         """min_stuff_area scaled to an image of image_size (H, W)."""
@@ -140,7 +154,7 @@ class PanopticFusion(nn.Module):
         scale = (int(image_size[0]) * int(image_size[1])) / (self.reference_size[0] * self.reference_size[1])
         return self.min_stuff_area * scale
 
-    def _check(self, semantic_logits, boxes, scores, labels, mask_logits) -> None:
+    def _check(self, semantic_logits, boxes, scores, labels, mask_logits, ranges) -> None:
         channels = self.num_thing_classes + self.num_stuff_classes
         if semantic_logits.ndim != 3 or semantic_logits.shape[0] != channels:
             raise ValueError(f"semantic logits must be ({channels}, H, W), got {tuple(semantic_logits.shape)}")
@@ -154,6 +168,12 @@ class PanopticFusion(nn.Module):
             raise ValueError(f"mask logits must be ({count}, M, M), got {tuple(mask_logits.shape)}")
         if count and (int(labels.min()) < 0 or int(labels.max()) >= self.num_thing_classes):
             raise ValueError(f"detection labels must be thing indices 0..{self.num_thing_classes - 1}")
+        if self.range_gate > 0:
+            if ranges is None:
+                raise ValueError("range_gate > 0 needs the ranges of the image (range_gate.input_ranges)")
+            if tuple(ranges.shape) != tuple(semantic_logits.shape[1:]):
+                raise ValueError(f"ranges must be {tuple(semantic_logits.shape[1:])} like the logits, got "
+                                 f"{tuple(ranges.shape)}")
 
     def forward(
         self,
@@ -162,8 +182,9 @@ class PanopticFusion(nn.Module):
         scores: torch.Tensor,
         labels: torch.Tensor,
         mask_logits: torch.Tensor,
+        ranges: torch.Tensor | None = None,
     ) -> PanopticFusionResult:
-        self._check(semantic_logits, boxes, scores, labels, mask_logits)
+        self._check(semantic_logits, boxes, scores, labels, mask_logits, ranges)
         image_size = tuple(semantic_logits.shape[1:])
         device = semantic_logits.device
         logits = semantic_logits.float()
@@ -179,6 +200,11 @@ class PanopticFusion(nn.Module):
             pixel_range = box_pixel_range(boxes[index], image_size)
             row0, row1, col0, col1 = pixel_range
             pasted, mask = paste_mask(mask_logits[index], boxes[index], pixel_range, self.mask_thresh)
+            if self.range_gate > 0:
+                box_width = float(boxes[index, 2] - boxes[index, 0])
+                pasted = gate_mask_logits(pasted, mask, ranges[row0:row1, col0:col1].to(device).float(),
+                                          box_width, image_size[1], self.range_gate, self.range_gate_fill_width)
+                mask = torch.sigmoid(pasted) > self.mask_thresh
             area = int(mask.sum())
             region = occupied[row0:row1, col0:col1]
             if area > 0 and int((region & mask).sum()) / area > self.overlap_thresh:

@@ -80,22 +80,21 @@ def _source_indices(source: int, target: int) -> tuple[np.ndarray, np.ndarray]:
     return np.clip(candidates, 0, source - 1), inside
 
 
-def _resize_nearest(
-    labels: np.ndarray, size: Sequence[int], what: str, valid: np.ndarray | None = None
-) -> np.ndarray:
-    height, width = _size(size, what)
-    labels = np.asarray(labels)
-    if labels.ndim < 2:
-        raise ValueError(f"labels must be (..., H, W), got shape {labels.shape}")
-    if not (np.issubdtype(labels.dtype, np.integer) or labels.dtype == np.bool_):
-        raise ValueError(f"labels must have an integer dtype, got {labels.dtype}")
-    if labels.shape[-2:] == (height, width):
-        return labels.copy()
-    source_h, source_w = labels.shape[-2:]
+def footprint_sources(
+    source_size: Sequence[int], size: Sequence[int], valid: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols), both (h, w) int64: the source pixel each pixel of an image of `size` reads.
+
+    Nearest sampling at pixel centres; with valid (H, W) bool, a shrunk pixel reads the valid pixel of its
+    footprint nearest its centre instead, the nearest pixel only where none is valid (resize_labels).
+    """
+    height, width = _size(size, "size")
+    source_h, source_w = _size(source_size, "source size")
     if valid is None:
         rows = nearest_indices(source_h, height)
         cols = nearest_indices(source_w, width)
-        return np.ascontiguousarray(labels[..., rows[:, None], cols[None, :]])
+        return (np.broadcast_to(rows[:, None], (height, width)).copy(),
+                np.broadcast_to(cols[None, :], (height, width)).copy())
     valid = np.asarray(valid, dtype=bool)
     if valid.shape != (source_h, source_w):
         raise ValueError(f"valid must be ({source_h}, {source_w}) like the labels' last two axes, got {valid.shape}")
@@ -115,7 +114,22 @@ def _resize_nearest(
         chosen_rows = np.where(usable, r, chosen_rows)
         chosen_cols = np.where(usable, c, chosen_cols)
         found |= usable
-    return np.ascontiguousarray(labels[..., chosen_rows, chosen_cols])
+    return chosen_rows, chosen_cols
+
+
+def _resize_nearest(
+    labels: np.ndarray, size: Sequence[int], what: str, valid: np.ndarray | None = None
+) -> np.ndarray:
+    height, width = _size(size, what)
+    labels = np.asarray(labels)
+    if labels.ndim < 2:
+        raise ValueError(f"labels must be (..., H, W), got shape {labels.shape}")
+    if not (np.issubdtype(labels.dtype, np.integer) or labels.dtype == np.bool_):
+        raise ValueError(f"labels must have an integer dtype, got {labels.dtype}")
+    if labels.shape[-2:] == (height, width):
+        return labels.copy()
+    rows, cols = footprint_sources(labels.shape[-2:], (height, width), valid)
+    return np.ascontiguousarray(labels[..., rows, cols])
 
 
 def resize_labels(labels: np.ndarray, input_size: Sequence[int], valid: np.ndarray | None = None) -> np.ndarray:

@@ -1,0 +1,72 @@
+"""Range-gated instance masks: a detection's mask redrawn from the range image inside its box.
+
+Not part of EfficientLPT (off unless infer.range_gate > 0; benchmarks/RESULTS.md, "Range-gated masks"). A mask
+head on stride-4 features draws an object of a few pixels (a pedestrian is about 8 x 9 px at 64 x 1024) on
+2 x 2 cells and gets it wrong, while the range image already separates it from what lies behind: inside the
+box, the object's points are those at about its own distance. So:
+
+1. reference range: the median range of the pixels the network's own mask covers, or, where it covers no pixel
+   with a point, the first quartile of the box's ranges (the object is in front of its background);
+2. the object's width across the line of sight: box width x reference range x the angle of a column (the image
+   spans 360 degrees); depth tolerance: that width, at least min_depth metres (objects are about as deep as
+   they are wide, so a car keeps its whole side and a pedestrian loses the wall behind it);
+3. a pixel of the box without a point, or nearer or farther than the tolerance from the reference range, leaves
+   the mask (its logit is lowered to at most -MARGIN);
+4. for an object narrower than fill_width metres the pixels within the tolerance also enter it (their logits are
+   raised to at least +MARGIN): its mask is drawn from the range image alone. Only narrow objects, because the
+   box of a wide one also holds the ground it stands on at its own range, within its wider tolerance.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from lptpipe.model.preprocess import footprint_sources
+
+# The logit a gated pixel is pushed to at least (sigmoid 0.88): in the mask, and, through ML_A = 4 x logit in the
+# fusion, an instance term that outbids stuff logits of up to about 8.
+MARGIN = 2.0
+
+
+def input_ranges(image: np.ndarray, input_size: Sequence[int]) -> torch.Tensor:
+    """(h, w) float32 metres at the network input size: the range of the point each input pixel stands for.
+
+    image: (5, H, W) native range image (range -1 on empty pixels). Each input pixel reads the pixel of its
+    footprint that its labels read (lptpipe.model.preprocess.resize_panoptic: the point nearest its centre), NaN
+    where the footprint holds no point.
+    """
+    native_range = np.asarray(image)[0]
+    occupied = native_range >= 0
+    rows, cols = footprint_sources(native_range.shape, input_size, occupied)
+    ranges = np.where(occupied[rows, cols], native_range[rows, cols], np.nan).astype(np.float32)
+    return torch.from_numpy(ranges)
+
+
+def gate_mask_logits(
+    pasted: torch.Tensor,
+    mask: torch.Tensor,
+    ranges: torch.Tensor,
+    box_width: float,
+    image_width: int,
+    min_depth: float,
+    fill_width: float,
+) -> torch.Tensor:
+    """A detection's pasted mask logits (rows, cols) redrawn from the ranges (rows, cols; NaN: no point) of the
+    same pixels (module docstring); mask is the network's own (sigmoid > threshold). Unchanged where the box
+    holds no point."""
+    has_point = torch.isfinite(ranges)
+    if not bool(has_point.any()):
+        return pasted
+    seed = mask & has_point
+    if bool(seed.any()):
+        reference = float(torch.quantile(ranges[seed], 0.5, interpolation="lower"))
+    else:
+        reference = float(torch.quantile(ranges[has_point], 0.25, interpolation="lower"))
+    width = float(box_width) * reference * 2.0 * math.pi / int(image_width)
+    inside = has_point & ((ranges - reference).abs() < max(float(min_depth), width))
+    kept = pasted.clamp(min=MARGIN) if width < fill_width else pasted
+    return torch.where(inside, kept, pasted.clamp(max=-MARGIN))
