@@ -27,8 +27,9 @@ import torch
 
 from lptpipe.model.preprocess import footprint_sources
 
-# The logit a gated pixel is pushed to at least (sigmoid 0.88): in the mask, and, through ML_A = 4 x logit in the
-# fusion, an instance term that outbids stuff logits of up to about 8.
+# The logit a gated pixel is pushed to at least (sigmoid 0.88), and the one a pixel that leaves the mask is pushed
+# to at most: beyond the mask threshold either way, and in the fusion ML_A = 4 x logit = +-8, an instance term
+# that outbids stuff logits of a few units even where the class's semantic logit is negative.
 MARGIN = 2.0
 
 
