@@ -3,7 +3,8 @@
 The fixture is the synthetic v1.0-mini dataset of tests/conftest.py (seed 0, 5 keyframes per scene,
 normal traffic); the shipped model never saw seed 0. The pipeline runs with the model backend on
 mini_val, the evaluator scores it (task tracking), and the headline metrics go to
-lptpipe/assets/efficientlpt-lite.check.json beside the checkpoint, with the checkpoint's sha256.
+lptpipe/assets/efficientlpt-lite.check.json beside the checkpoint, with the checkpoint's sha256; then the
+same with the range-gated masks (RANGE_GATE), under "tracking_range_gate".
 
     python benchmarks/record_shipped_metrics.py [--checkpoint lptpipe/assets/efficientlpt-lite.safetensors]
 """
@@ -29,6 +30,7 @@ from lptpipe.training.checkpointing import sha256  # noqa: E402
 from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings  # noqa: E402
 
 KEYS = ("PAT", "PQ", "TQ", "PTQ", "LSTQ", "mIoU")
+RANGE_GATE = ("infer.range_gate=0.5",)
 
 
 def shipped_check(checkpoint: Path, scratch: Path) -> dict:
@@ -36,19 +38,18 @@ def shipped_check(checkpoint: Path, scratch: Path) -> dict:
     data = make_dataset(scratch / "data", **MINI_FIXTURE)
     reader = NuScenesReader(data, "v1.0-mini")
     scenes = reader.split_scene_names("mini_val")
-    settings = RunSettings(dataroot=str(data), version="v1.0-mini", scenes=tuple(scenes),
-                           overrides=("infer.backend=model",), checkpoint=str(checkpoint))
     work = scratch / "work"
-    record_settings(work, settings)
-    result = execute(work, settings, show_progress=False)
-    if not result.ok:
-        raise SystemExit(result.summary())
-    metrics = evaluate(reader, "mini_val", WorkDirPredictions(work, reader, scenes), task="tracking")
-    return {
-        "checkpoint_sha256": sha256(checkpoint),
-        "dataset": {**MINI_FIXTURE, "split": "mini_val"},
-        "tracking": {key: metrics["tracking"]["all"][key] for key in KEYS},
-    }
+    record = {"checkpoint_sha256": sha256(checkpoint), "dataset": {**MINI_FIXTURE, "split": "mini_val"}}
+    for name, extra in (("tracking", ()), ("tracking_range_gate", RANGE_GATE)):
+        settings = RunSettings(dataroot=str(data), version="v1.0-mini", scenes=tuple(scenes),
+                               overrides=("infer.backend=model", *extra), checkpoint=str(checkpoint))
+        record_settings(work, settings)
+        result = execute(work, settings, show_progress=False)
+        if not result.ok:
+            raise SystemExit(result.summary())
+        metrics = evaluate(reader, "mini_val", WorkDirPredictions(work, reader, scenes), task="tracking")
+        record[name] = {key: metrics["tracking"]["all"][key] for key in KEYS}
+    return record
 
 
 def main() -> None:

@@ -14,6 +14,7 @@ from lptpipe.training.checkpointing import sha256
 from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings
 
 RECORD = DEFAULT_CHECKPOINT.with_suffix(".check.json")
+RANGE_GATE = ("infer.range_gate=0.5",)  # as benchmarks/record_shipped_metrics.py records it
 
 
 def test_the_shipped_checkpoint_is_installed_small_and_loads_on_the_cpu():
@@ -35,12 +36,14 @@ def test_the_shipped_model_reproduces_its_recorded_metrics(mini_root, tmp_path):
     reader = NuScenesReader(mini_root, "v1.0-mini")
     scenes = reader.split_scene_names("mini_val")
     # No checkpoint given: the run takes the shipped one.
-    settings = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=tuple(scenes),
-                           overrides=("infer.backend=model",))
-    record_settings(tmp_path / "work", settings)
-    result = execute(tmp_path / "work", settings, show_progress=False)
-    assert result.ok, result.summary()
-    metrics = evaluate(reader, "mini_val", WorkDirPredictions(tmp_path / "work", reader, scenes), task="tracking")
-    for key, value in record["tracking"].items():
-        # CPU kernels may round differently on another machine: a few flipped pixels, not a different model.
-        assert metrics["tracking"]["all"][key] == pytest.approx(value, abs=0.01), key
+    # Then the same work folder with the range-gated masks: infer and the stages after it rerun.
+    for name, extra in (("tracking", ()), ("tracking_range_gate", RANGE_GATE)):
+        settings = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=tuple(scenes),
+                               overrides=("infer.backend=model", *extra))
+        record_settings(tmp_path / "work", settings)
+        result = execute(tmp_path / "work", settings, show_progress=False)
+        assert result.ok, result.summary()
+        metrics = evaluate(reader, "mini_val", WorkDirPredictions(tmp_path / "work", reader, scenes), task="tracking")
+        for key, value in record[name].items():
+            # CPU kernels may round differently on another machine: a few flipped pixels, not a different model.
+            assert metrics["tracking"]["all"][key] == pytest.approx(value, abs=0.01), (name, key)
