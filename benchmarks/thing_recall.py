@@ -51,7 +51,8 @@ def main() -> None:
     model.fusion.range_gate_fill_width = args.fill_width
     reader = NuScenesReader(args.data, args.version)
     projection = ProjectionParams.from_mapping(load_stage_defaults()["project"])
-    recall = ThingRecall(min_pixels=args.min_pixels, mask_thresh=model.fusion.mask_thresh)
+    recall = ThingRecall(min_pixels=args.min_pixels, mask_thresh=model.fusion.mask_thresh,
+                         range_gate=args.range_gate, fill_width=args.fill_width)
     triplets = 0
     for name in reader.split_scene_names(args.split):
         scene = reader.scene(name)
@@ -64,7 +65,7 @@ def main() -> None:
                 detection = model.roi_heads(dense.pyramid, proposals, dense.semantic_feature, model.input_size)[0]
                 ranges = input_ranges(image, model.input_size) if args.range_gate > 0 else None
                 fused = model.fuse(dense.semantic_logits[0], detection, ranges)
-            recall.add(semantic, instance, proposals[0], detection, fused)
+            recall.add(semantic, instance, proposals[0], detection, fused, ranges)
             triplets += 1
     result = recall.compute()
     names = load_taxonomy().challenge_names

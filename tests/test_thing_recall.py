@@ -6,6 +6,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from lptpipe.model.fusion import PanopticFusion
@@ -86,3 +87,37 @@ def test_each_instance_is_counted_where_it_was_lost():
     recall.add(semantic, instance, proposals[:0], det, fused)  # no proposal at all
     assert recall.compute()[PEDESTRIAN]["dropped"] == 2
     assert recall.compute()[CAR]["proposed"] == 1
+
+
+def test_mask_iou_is_of_the_range_gated_mask_where_the_fusion_gates():
+    # A pedestrian 3 rows x 2 columns at 10 m, the wall 30 m behind it in its box's last row, on a 1024-column
+    # image: the box is 2 x 10 x 2 pi / 1024 = 0.12 m wide, narrower than the 1.5 m fill width. The network
+    # draws nothing (logit -3): its own mask has IoU 0; the gate fills the 3 rows within 0.5 m of the box's
+    # lower quartile range (10 m) and leaves the wall out: IoU 1.
+    height, width = 4, 1024
+    semantic = np.full((height, width), DRIVEABLE, dtype=np.int64)
+    instance = np.zeros((height, width), dtype=np.int64)
+    semantic[0:3, 100:102], instance[0:3, 100:102] = PEDESTRIAN, 1
+    ranges = torch.full((height, width), 30.0)
+    ranges[0:3, 100:102] = 10.0
+    det = {
+        "boxes": torch.tensor([[100.0, 0.0, 102.0, 4.0]]),
+        "labels": torch.tensor([PEDESTRIAN - 1]),
+        "scores": torch.tensor([0.9]),
+        "mask_logits": torch.full((1, 14, 14), -3.0),
+    }
+    logits = torch.zeros(16, height, width)
+    logits[DRIVEABLE - 1] = 1.0
+    ious = []
+    for gate in (0.0, 0.5):
+        fused = PanopticFusion(min_stuff_area=1, reference_size=None, range_gate=gate)(
+            logits, det["boxes"], det["scores"], det["labels"], det["mask_logits"], ranges if gate else None
+        )
+        recall = ThingRecall(min_pixels=6, range_gate=gate)
+        recall.add(semantic, instance, det["boxes"], det, fused, ranges if gate else None)
+        result = recall.compute()[PEDESTRIAN]
+        ious.append(result["mask_iou"])
+        assert result["found"] == (1 if gate else 0)  # the fusion placed the gated mask, nothing without it
+    assert ious == [0.0, 1.0]
+    with pytest.raises(ValueError, match="ranges"):
+        ThingRecall(range_gate=0.5).add(semantic, instance, det["boxes"], det, fused)

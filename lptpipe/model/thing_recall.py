@@ -12,7 +12,8 @@ targets' resize_panoptic labels), per challenge class:
 - found: a panoptic segment of its class covers it with IoU > 0.5, counted on labelled pixels only (the others
   hold no point, so nothing downstream ever reads them);
 - mask_iou: the median IoU of the best-overlapping detection's own mask (sigmoid > mask_thresh inside its box)
-  with the instance, over the boxed instances, on labelled pixels.
+  with the instance, over the boxed instances, on labelled pixels; with range_gate > 0, the mask as the range
+  gate redraws it (lptpipe.model.range_gate), the one the fusion then uses.
 Each image is added with ThingRecall.add and the figures read with compute, as the devkit's evaluators do.
 """
 
@@ -25,6 +26,7 @@ import torch
 
 from lptpipe.model.box_ops import box_iou
 from lptpipe.model.fusion import PanopticFusionResult, box_pixel_range, paste_mask
+from lptpipe.model.range_gate import gate_mask_logits
 
 COUNTS = ("instances", "proposed", "located", "boxed", "confident", "dropped", "unplaced", "found")
 MATCH_IOU = 0.5
@@ -32,22 +34,40 @@ CONFIDENT_SCORE = 0.5
 
 
 def detection_mask(
-    mask_logits: torch.Tensor, box: torch.Tensor, image_size: tuple[int, int], mask_thresh: float
+    mask_logits: torch.Tensor,
+    box: torch.Tensor,
+    image_size: tuple[int, int],
+    mask_thresh: float,
+    ranges: torch.Tensor | None = None,
+    range_gate: float = 0.0,
+    fill_width: float = 1.5,
 ) -> np.ndarray:
-    """(H, W) bool: a detection's mask pasted into its box as the fusion pastes it, thresholded."""
+    """(H, W) bool: a detection's mask pasted into its box as the fusion pastes it, thresholded; with
+    range_gate > 0, redrawn from ranges (H, W) as the fusion's range gate redraws it."""
     pixel_range = box_pixel_range(box, image_size)
     row0, row1, col0, col1 = pixel_range
+    pasted, inside = paste_mask(mask_logits, box.float(), pixel_range, mask_thresh)
+    if range_gate > 0:
+        box_width = float(box[2] - box[0])
+        pasted = gate_mask_logits(pasted, inside, ranges[row0:row1, col0:col1].float(), box_width, image_size[1],
+                                  range_gate, fill_width)
+        inside = torch.sigmoid(pasted) > mask_thresh
     mask = np.zeros(image_size, dtype=bool)
-    mask[row0:row1, col0:col1] = paste_mask(mask_logits, box.float(), pixel_range, mask_thresh)[1].cpu().numpy()
+    mask[row0:row1, col0:col1] = inside.cpu().numpy()
     return mask
 
 
 class ThingRecall:
     """Per-class account of the ground-truth thing instances (module docstring)."""
 
-    def __init__(self, min_pixels: int = 8, mask_thresh: float = 0.5) -> None:
+    def __init__(
+        self, min_pixels: int = 8, mask_thresh: float = 0.5, range_gate: float = 0.0, fill_width: float = 1.5
+    ) -> None:
+        """range_gate, fill_width: the fusion's (PanopticFusion.range_gate, range_gate_fill_width), for mask_iou."""
         self.min_pixels = int(min_pixels)
         self.mask_thresh = float(mask_thresh)
+        self.range_gate = float(range_gate)
+        self.fill_width = float(fill_width)
         self.counts: dict[int, dict[str, int]] = defaultdict(lambda: dict.fromkeys(COUNTS, 0))
         self.mask_ious: dict[int, list[float]] = defaultdict(list)
         self.mistaken_for: dict[int, Counter[int]] = defaultdict(Counter)
@@ -59,10 +79,13 @@ class ThingRecall:
         proposals: torch.Tensor,
         detection: dict[str, torch.Tensor],
         fused: PanopticFusionResult,
+        ranges: torch.Tensor | None = None,
     ) -> None:
         """One image: its ground truth at the input size (challenge classes, instance ids, both (h, w)), the
-        RPN's proposals (EfficientLPT.propose), the cascade's detections from them (EfficientLPT.detect) and
-        their fusion (EfficientLPT.fuse)."""
+        RPN's proposals (EfficientLPT.propose), the cascade's detections from them (EfficientLPT.detect), their
+        fusion (EfficientLPT.fuse) and, with range_gate > 0, the ranges (h, w) the fusion gated them by."""
+        if self.range_gate > 0 and ranges is None:
+            raise ValueError("range_gate > 0 needs the image's ranges (range_gate.input_ranges)")
         semantic = np.asarray(semantic)
         instance = np.asarray(instance)
         image_size = (int(semantic.shape[0]), int(semantic.shape[1]))
@@ -101,8 +124,9 @@ class ThingRecall:
                     counts["dropped"] += 1
                 elif best not in placed:
                     counts["unplaced"] += 1
-                own = detection_mask(detection["mask_logits"][best], detection["boxes"][best], image_size,
-                                     self.mask_thresh) & labelled
+                own = detection_mask(detection["mask_logits"][best], detection["boxes"][best].float().cpu(),
+                                     image_size, self.mask_thresh, None if ranges is None else ranges.cpu(),
+                                     self.range_gate, self.fill_width) & labelled
                 self.mask_ious[cls].append(float((own & pixels).sum() / (own | pixels).sum()))
             counts["found"] += self._found(pixels, cls, segments, segment_class, labelled)
 
