@@ -16,6 +16,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from lptpipe.data.nuscenes import NuScenesReader
@@ -79,7 +80,9 @@ def main() -> None:
             total[c] += row[c]
         iou = "-" if math.isnan(row["mask_iou"]) else f"{row['mask_iou']:.2f}"
         print(f"{names[cls]:<22}" + "".join(f"{row[c]:>11}" for c in COUNTS) + f"{iou:>10}")
-    print(f"{'all':<22}" + "".join(f"{total[c]:>11}" for c in COUNTS))
+    every_iou = [iou for ious in recall.mask_ious.values() for iou in ious]
+    all_iou = f"{np.median(every_iou):.2f}" if every_iou else "-"
+    print(f"{'all':<22}" + "".join(f"{total[c]:>11}" for c in COUNTS) + f"{all_iou:>10}")
     for cls, row in result.items():
         if row["mistaken_for"]:
             given = ", ".join(f"{names[c]} {n}" for c, n in row["mistaken_for"].items())
