@@ -173,7 +173,7 @@ class EfficientLPT(nn.Module):
         )
 
     def _fuse(
-        self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor], ranges: torch.Tensor | None
+        self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor], ranges: torch.Tensor | None = None
     ) -> PanopticPrediction:
         fused = self.fuse(semantic_logits, detection, ranges)
         return PanopticPrediction(
