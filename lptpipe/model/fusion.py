@@ -91,12 +91,26 @@ def paste_mask_logits(logits: torch.Tensor, box: torch.Tensor, pixel_range: tupl
 
 
 def paste_mask(
-    logits: torch.Tensor, box: torch.Tensor, pixel_range: tuple[int, int, int, int], mask_thresh: float
+    logits: torch.Tensor,
+    box: torch.Tensor,
+    pixel_range: tuple[int, int, int, int],
+    mask_thresh: float,
+    ranges: torch.Tensor | None = None,
+    range_gate: float = 0.0,
+    fill_width: float = 1.5,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """A detection's (M, M) mask logits pasted over pixel_range (paste_mask_logits, in float32) and the mask
-    they draw there, sigmoid > mask_thresh: both (rows, cols)."""
+    they draw there, sigmoid > mask_thresh: both (rows, cols). With range_gate > 0 the pasted logits are first
+    redrawn from ranges, the whole image's (H, W) (lptpipe.model.range_gate.gate_mask_logits)."""
     pasted = paste_mask_logits(logits.float(), box, pixel_range)
-    return pasted, torch.sigmoid(pasted) > mask_thresh
+    mask = torch.sigmoid(pasted) > mask_thresh
+    if range_gate > 0:
+        row0, row1, col0, col1 = pixel_range
+        box_ranges = ranges[row0:row1, col0:col1].to(pasted.device).float()
+        pasted = gate_mask_logits(pasted, mask, box_ranges, float(box[2] - box[0]), int(ranges.shape[1]),
+                                  range_gate, fill_width)
+        mask = torch.sigmoid(pasted) > mask_thresh
+    return pasted, mask
 
 
 class PanopticFusion(nn.Module):
@@ -199,12 +213,8 @@ class PanopticFusion(nn.Module):
         for index in candidates.tolist():
             pixel_range = box_pixel_range(boxes[index], image_size)
             row0, row1, col0, col1 = pixel_range
-            pasted, mask = paste_mask(mask_logits[index], boxes[index], pixel_range, self.mask_thresh)
-            if self.range_gate > 0:
-                box_width = float(boxes[index, 2] - boxes[index, 0])
-                pasted = gate_mask_logits(pasted, mask, ranges[row0:row1, col0:col1].to(device).float(),
-                                          box_width, image_size[1], self.range_gate, self.range_gate_fill_width)
-                mask = torch.sigmoid(pasted) > self.mask_thresh
+            pasted, mask = paste_mask(mask_logits[index], boxes[index], pixel_range, self.mask_thresh, ranges,
+                                      self.range_gate, self.range_gate_fill_width)
             area = int(mask.sum())
             region = occupied[row0:row1, col0:col1]
             if area > 0 and int((region & mask).sum()) / area > self.overlap_thresh:

@@ -26,7 +26,6 @@ import torch
 
 from lptpipe.model.box_ops import box_iou
 from lptpipe.model.fusion import PanopticFusionResult, box_pixel_range, paste_mask
-from lptpipe.model.range_gate import gate_mask_logits
 
 COUNTS = ("instances", "proposed", "located", "boxed", "confident", "dropped", "unplaced", "found")
 MATCH_IOU = 0.5
@@ -46,12 +45,7 @@ def detection_mask(
     range_gate > 0, redrawn from ranges (H, W) as the fusion's range gate redraws it."""
     pixel_range = box_pixel_range(box, image_size)
     row0, row1, col0, col1 = pixel_range
-    pasted, inside = paste_mask(mask_logits, box.float(), pixel_range, mask_thresh)
-    if range_gate > 0:
-        box_width = float(box[2] - box[0])
-        pasted = gate_mask_logits(pasted, inside, ranges[row0:row1, col0:col1].float(), box_width, image_size[1],
-                                  range_gate, fill_width)
-        inside = torch.sigmoid(pasted) > mask_thresh
+    inside = paste_mask(mask_logits, box.float(), pixel_range, mask_thresh, ranges, range_gate, fill_width)[1]
     mask = np.zeros(image_size, dtype=bool)
     mask[row0:row1, col0:col1] = inside.cpu().numpy()
     return mask
