@@ -1,7 +1,9 @@
 """stitch: scene-wide track ids, by the streaming reducer over consecutive triplets.
 
 One row group per keyframe, in keyframe order: the final label of every point of that keyframe's
-scan (challenge class * 1000 + track id), as the submission encodes it.
+scan (challenge class * 1000 + track id), as the submission encodes it. With stitch.later_view_vote the
+labels of a scan are voted from every triplet that holds it (lptpipe/tracking/later_views.py), so a
+keyframe is written two triplets after its own.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import pyarrow as pa
 
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.stage import Stage, StageContext
+from lptpipe.tracking.later_views import LaterViewVote
 from lptpipe.tracking.stitch import StitchParams, TrackStitcher
 from stages import accumulate, segregate
 
@@ -35,10 +38,21 @@ def check_params(params: Mapping[str, Any]) -> None:
 
 
 def run(ctx: StageContext) -> None:
-    stitcher = TrackStitcher(
-        StitchParams.from_mapping(ctx.params), num_scans=accumulate.num_scans_of(ctx.upstream_path("accumulate"))
-    )
+    params = StitchParams.from_mapping(ctx.params)
+    stitcher = TrackStitcher(params, num_scans=accumulate.num_scans_of(ctx.upstream_path("accumulate")))
+    # With the vote, a scan waits for every later triplet that holds it.
+    later = LaterViewVote(stitcher.num_scans - 1 if params.later_view_vote else 0)
     reused = 0
+    written = 0
+
+    def write(scans: list[tuple[int, np.ndarray]]) -> None:
+        nonlocal written
+        for scan_index, label in scans:
+            if scan_index != written:
+                raise ValueError(f"stitch would write scan {scan_index} as keyframe {written}")
+            out.write({"label": label})
+            written += 1
+
     with (
         RowGroupReader(ctx.upstream_path("segregate"), segregate.SCHEMA) as src,
         RowGroupWriter(ctx.output, SCHEMA) as out,
@@ -47,11 +61,12 @@ def run(ctx: StageContext) -> None:
             stitched = stitcher.push(members_of(src.read_row_group(t)))
             if stitched.scan_index != t:
                 raise ValueError(f"triplet {t} ends with scan {stitched.scan_index}, expected scan {t}")
-            out.write({"label": stitched.panoptic})
+            write(later.push(stitched.scan_index, stitched.members))
             for event in stitched.events:
                 reused += 1
                 if reused <= MAX_REUSE_NOTES:
                     ctx.note(event.message)
+        write(later.finish())
     if reused > MAX_REUSE_NOTES:
         ctx.note(f"{reused} track ids in all were given again because a class ran out of its 999 ids")
 

@@ -172,6 +172,36 @@ def test_the_oracle_at_the_lite_input_size_reruns_infer_on_and_scores_below_the_
     assert tracking() == native
 
 
+def test_the_later_view_vote_reruns_only_stitch_and_never_changes_stuff(oracle_run, mini_root, mini_reader):
+    def labels() -> dict[str, list[np.ndarray]]:
+        return {s: [lab for _, lab in iter_scene_labels(oracle_run, mini_reader, s)] for s in VAL}
+
+    before = {s: stage_runs(oracle_run, s) for s in VAL}
+    plain = labels()
+    code, out = run_val(mini_root, oracle_run, "--set", "stitch.later_view_vote=true")
+    assert code == 0 and "2 stage run(s), 10 up to date" in out, out
+    for scene in VAL:
+        after = stage_runs(oracle_run, scene)
+        assert [s for s in STAGES if after[s] != before[scene][s]] == ["stitch"]
+    voted = labels()
+    changed = not_stuff = 0
+    for scene in VAL:
+        assert len(voted[scene]) == len(plain[scene])
+        for p, v in zip(plain[scene], voted[scene], strict=True):
+            assert v.shape == p.shape and not label_value_problems(v)
+            stuff = p // 1000 >= 11
+            np.testing.assert_array_equal(v[stuff], p[stuff])
+            not_stuff += int(np.count_nonzero(~stuff))
+            changed += int(np.count_nonzero(v != p))
+    # The oracle's triplets agree on almost every point; the few that change are points another scan hides
+    # in their pixel in one triplet (void there, or the neighbour's label from the KNN). 86 of 65,941 when
+    # this was written, 29 of them void.
+    assert 0 < changed < 0.01 * not_stuff
+    code, out = run_val(mini_root, oracle_run)
+    assert code == 0 and "2 stage run(s), 10 up to date" in out, out
+    assert all(np.array_equal(a, b) for s in VAL for a, b in zip(labels()[s], plain[s], strict=True))
+
+
 def test_status_shows_done_then_stale_after_a_scan_changes(broken_copy, tmp_path):
     root = broken_copy()
     work = tmp_path / "work"

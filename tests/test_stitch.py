@@ -8,6 +8,7 @@ import pytest
 from lptpipe.errors import ConfigError
 from lptpipe.manifests import load_manifest
 from lptpipe.tracking.ids import IdReused, StitchError
+from lptpipe.tracking.later_views import LaterViewVote, has_track, vote_labels
 from lptpipe.tracking.stitch import StitchParams, TrackStitcher
 
 CAR, PED, TRUCK, ROAD, SIDEWALK = 4, 7, 10, 11, 13
@@ -438,3 +439,123 @@ def test_state_stays_bounded_over_a_300_triplet_scene():
     assert len({s.state_nbytes for s in sizes[2:]}) == 1  # constant once the triplets are full
     assert final.state_nbytes <= 2 * n * 2 + 17 * 1000 * 8 + 17 * 8
     assert final.ids_used[CAR] > 500 and final.ids_reused == 0
+
+
+# ----------------------------------------------------------------------------------------------
+# later_view_vote: scan k's labels from triplets k, k+1 and k+2
+
+
+def stitch_and_vote(scans, params, num_later, *, missed=(), relabel_in=None, seed=0, drop=0.0):
+    """run_with_misses (and run_noisy's random drops) with the outputs through LaterViewVote(num_later).
+
+    relabel_in: {triplet: (true track, class)}: that triplet gives the track's points this class instead."""
+    rng = np.random.default_rng(seed)
+    stitcher = TrackStitcher(params)
+    vote = LaterViewVote(num_later)
+    written = []
+    for k in range(len(scans)):
+        members = []
+        for s, sem, inst in triplet_members(scans, k, rng):
+            lost = (inst > 0) & ((k in missed) | (rng.random(inst.shape[0]) < drop))
+            sem = np.where(lost, 0, sem).astype(np.uint8)
+            if relabel_in and k in relabel_in:
+                track, cls = relabel_in[k]
+                sem = np.where(scans[s][1] == track, cls, sem).astype(np.uint8)
+            members.append((s, sem, np.where(lost, 0, inst)))
+        stitched = stitcher.push(members)
+        assert [s for s, _ in stitched.members] == [s for s, _, _ in members]
+        np.testing.assert_array_equal(stitched.members[-1][1], stitched.panoptic)
+        ready = vote.push(stitched.scan_index, stitched.members)
+        # A scan comes out num_later triplets after its own, in order.
+        assert [s for s, _ in ready] == ([k - num_later] if k >= num_later else [])
+        written += ready
+    tail = vote.finish()
+    assert [s for s, _ in tail] == list(range(max(0, len(scans) - num_later), len(scans)))
+    assert vote.finish() == []
+    return [label for _, label in written + tail]
+
+
+def test_vote_labels_by_hand():
+    #               car 1  road   void  void  car 0  ped 2  car 1  road   car 1
+    own = np.array([4001, 11000, 0, 0, 4000, 7002, 4001, 11000, 4001], dtype=np.uint16)
+    a = np.array([4003, 4001, 4001, 11000, 4005, 4006, 4003, 4001, 4001], dtype=np.uint16)
+    b = np.array([4003, 4001, 4002, 4002, 4005, 4007, 11000, 4001, 11000], dtype=np.uint16)
+    # Both later views agree: the track wins over a track (0) or a thing without id (4), never over stuff
+    # (1, 7). Void takes the first later track (2: the nearer view's; 3: the farther one's, as the nearer
+    # one is stuff). One later view against the own: the own stays (5, 6, 8).
+    np.testing.assert_array_equal(vote_labels(own, [a, b]), [4003, 11000, 4001, 4002, 4005, 7002, 4001, 11000, 4001])
+    # With one later view there is no vote, only the void fill; with none the own labels pass.
+    np.testing.assert_array_equal(vote_labels(own, [a]), [4001, 11000, 4001, 0, 4000, 7002, 4001, 11000, 4001])
+    np.testing.assert_array_equal(vote_labels(own, []), own)
+    assert vote_labels(own, [a, b]).dtype == np.uint16
+    with pytest.raises(ValueError, match="holds 2 points where the scan has 9"):
+        vote_labels(own, [a, b[:2]])
+
+
+def test_vote_gives_a_missed_triplet_its_scan_from_the_later_ones():
+    scans = [scan((ROAD, 0, 3), (CAR, 1, 4), (PED, 2, 2)) for _ in range(7)]
+    bridged = StitchParams(bridge_missed_triplet=True)
+    unvoted = [o.panoptic for o in run_with_misses(scans, {3}, bridged)]
+    for labels in (unvoted, stitch_and_vote(scans, bridged, 0, missed={3})):
+        assert [int(x[3]) for x in labels] == [4001, 4001, 4001, 0, 4001, 4001, 4001]
+    # Triplet 4 holds scan 3 and continues track 1 there (bridged): scan 3 takes it.
+    for num_later in (1, 2):
+        labels = stitch_and_vote(scans, bridged, num_later, missed={3})
+        assert [int(x[3]) for x in labels] == [4001] * 7
+        assert [int(x[7]) for x in labels] == [7001] * 7
+        assert [int(x[0]) for x in labels] == [11000] * 7
+    # Two missed triplets: scan 3 is held by triplet 5 (the second later view), which starts track 2.
+    twice = stitch_and_vote(scans, bridged, 1, missed={3, 4})
+    assert [int(x[3]) for x in twice] == [4001, 4001, 4001, 0, 4002, 4002, 4002]
+    twice = stitch_and_vote(scans, bridged, 2, missed={3, 4})
+    assert [int(x[3]) for x in twice] == [4001, 4001, 4001, 4002, 4002, 4002, 4002]
+
+
+def test_vote_outvotes_a_class_confused_in_one_triplet():
+    # Triplet 3 calls car 1 a truck on all its scans. Triplet 4 then shares only trucks with it, so its car
+    # starts track 2, with or without the vote; without it scan 3 is a truck, with it the car that both
+    # later triplets see there.
+    scans = [scan((ROAD, 0, 3), (CAR, 1, 4)) for _ in range(7)]
+    plain = stitch_and_vote(scans, StitchParams(), 0, relabel_in={3: (1, TRUCK)})
+    voted = stitch_and_vote(scans, StitchParams(), 2, relabel_in={3: (1, TRUCK)})
+    assert [int(x[3]) for x in plain] == [4001, 4001, 4001, 10001, 4002, 4002, 4002]
+    assert [int(x[3]) for x in voted] == [4001, 4001, 4001, 4002, 4002, 4002, 4002]
+    # Scan 2's later views disagree (triplet 3's truck, triplet 4's track 2): its own car 1 stays.
+    assert all(int(x[0]) == 11000 for x in voted)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_vote_recovers_dropped_points_with_their_own_ids(seed):
+    scans, _ = synthetic_scene(seed)
+    untracked = {}
+    for num_later in (0, 1, 2):
+        labels = stitch_and_vote(scans, StitchParams(), num_later, seed=seed + 100, drop=0.15)
+        label_of_true: dict[int, set[int]] = {}
+        true_of_label: dict[int, set[int]] = {}
+        count = 0
+        for (sem, trk), label in zip(scans, labels, strict=True):
+            things = trk > 0
+            tracked = has_track(label)
+            assert not tracked[~things].any()  # nothing is voted onto stuff or void
+            count += int(np.count_nonzero(things & ~tracked))
+            both = things & tracked
+            np.testing.assert_array_equal(label[both].astype(np.int64) // 1000, sem[both])
+            for t, lab in np.unique(np.stack([trk[both], label[both].astype(np.int64)]), axis=1).T.tolist():
+                label_of_true.setdefault(t, set()).add(lab)
+                true_of_label.setdefault(lab, set()).add(t)
+        assert all(len(v) == 1 for v in label_of_true.values())
+        assert all(len(v) == 1 for v in true_of_label.values())
+        untracked[num_later] = count
+    # Each later view recovers most of the points a triplet dropped at random (15 % -> ~2 % -> ~0.3 %).
+    assert untracked[1] < 0.25 * untracked[0]
+    assert untracked[2] < 0.4 * untracked[1]
+
+
+def test_later_view_vote_params():
+    assert StitchParams().later_view_vote is False
+    assert StitchParams.from_mapping({"later_view_vote": True}).later_view_vote is True
+    assert load_manifest("stages.toml")["stitch"]["later_view_vote"] is False
+    with pytest.raises(ConfigError, match="later_view_vote must be true or false"):
+        StitchParams.from_mapping({"later_view_vote": 1})
+    with pytest.raises(ConfigError, match="must be an integer >= 0"):
+        LaterViewVote(-1)

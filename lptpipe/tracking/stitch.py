@@ -50,8 +50,11 @@ class StitchParams:
     iou_threshold: float = 0.3
     min_overlap_points: int = 1
     bridge_missed_triplet: bool = False
+    later_view_vote: bool = False   # lptpipe/tracking/later_views.py; applied by the stitch stage
 
     def __post_init__(self) -> None:
+        if not isinstance(self.later_view_vote, bool):
+            raise ConfigError(f"stitch.later_view_vote must be true or false, got {self.later_view_vote!r}")
         if not isinstance(self.bridge_missed_triplet, bool):
             raise ConfigError(f"stitch.bridge_missed_triplet must be true or false, got {self.bridge_missed_triplet!r}")
         if isinstance(self.iou_threshold, bool) or not isinstance(self.iou_threshold, int | float):
@@ -66,7 +69,7 @@ class StitchParams:
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> StitchParams:
         """From a stage's parameter table; unknown keys are an error, missing ones take the defaults."""
-        known = {"iou_threshold", "min_overlap_points", "bridge_missed_triplet"}
+        known = {"iou_threshold", "min_overlap_points", "bridge_missed_triplet", "later_view_vote"}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ConfigError(f"stitch: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
@@ -84,6 +87,9 @@ class StitchedScan:
     matched: int             # instances of the triplet that continued a track
     new_tracks: int          # instances that started one
     events: tuple[IdReused, ...]
+    # Every member scan, oldest first, as this triplet labels it with scene-wide ids (scan index, (n,) uint16
+    # panoptic), the current scan last: what lptpipe/tracking/later_views.py votes with.
+    members: tuple[tuple[int, np.ndarray], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -201,6 +207,7 @@ class TrackStitcher:
             matched=int(np.count_nonzero(matched)),
             new_tracks=int(num_local - np.count_nonzero(matched)),
             events=tuple(events),
+            members=tuple((scan_indices[m], label[starts[m]:starts[m + 1]]) for m in range(len(scan_indices))),
         )
 
     # ------------------------------------------------------------------------------------------
