@@ -55,6 +55,15 @@ def stage_runs(work: Path, scene: str) -> dict[str, str]:
     return {name: rec.started for name, rec in manifest.stages.items()}
 
 
+def rerun_stages(data: Path, work: Path, summary: str, *extra: str) -> set[tuple[str, ...]]:
+    """`lptpipe run` with `extra` on a finished work dir: the stages each scene reran, as one set."""
+    before = {s: stage_runs(work, s) for s in VAL}
+    code, out = run_val(data, work, *extra)
+    assert code == 0 and summary in out, out
+    after = {s: stage_runs(work, s) for s in VAL}
+    return {tuple(stage for stage in STAGES if after[s][stage] != before[s][stage]) for s in VAL}
+
+
 def file_bytes(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
@@ -154,13 +163,10 @@ def test_the_oracle_at_the_lite_input_size_reruns_infer_on_and_scores_below_the_
         assert code == 0, text
         return json.loads(out.read_text())["tracking"]["all"]
 
-    before = {s: stage_runs(oracle_run, s) for s in VAL}
     native = tracking()
-    code, out = run_val(mini_root, oracle_run, "--set", "infer.oracle_input_size=[64,1024]")
-    assert code == 0 and "8 stage run(s), 4 up to date" in out, out
-    for scene in VAL:
-        after = stage_runs(oracle_run, scene)
-        assert [s for s in STAGES if after[s] != before[scene][s]] == ["infer", "backproject", "segregate", "stitch"]
+    lite_size = ("--set", "infer.oracle_input_size=[64,1024]")
+    rerun = rerun_stages(mini_root, oracle_run, "8 stage run(s), 4 up to date", *lite_size)
+    assert rerun == {("infer", "backproject", "segregate", "stitch")}
     lite = tracking()
     # What 64 x 1024 costs a perfect network: small objects and object borders (RESULTS: PAT 0.98 -> 0.87 on
     # 40-keyframe scenes).
@@ -176,13 +182,9 @@ def test_the_later_view_vote_reruns_only_stitch_and_never_changes_stuff(oracle_r
     def labels() -> dict[str, list[np.ndarray]]:
         return {s: [lab for _, lab in iter_scene_labels(oracle_run, mini_reader, s)] for s in VAL}
 
-    before = {s: stage_runs(oracle_run, s) for s in VAL}
     plain = labels()
-    code, out = run_val(mini_root, oracle_run, "--set", "stitch.later_view_vote=true")
-    assert code == 0 and "2 stage run(s), 10 up to date" in out, out
-    for scene in VAL:
-        after = stage_runs(oracle_run, scene)
-        assert [s for s in STAGES if after[s] != before[scene][s]] == ["stitch"]
+    rerun = rerun_stages(mini_root, oracle_run, "2 stage run(s), 10 up to date", "--set", "stitch.later_view_vote=true")
+    assert rerun == {("stitch",)}
     voted = labels()
     changed = not_stuff = 0
     for scene in VAL:
