@@ -4,7 +4,8 @@ The fixture is the synthetic v1.0-mini dataset of tests/conftest.py (seed 0, 5 k
 normal traffic); the shipped model never saw seed 0. The pipeline runs with the model backend on
 mini_val, the evaluator scores it (task tracking), and the headline metrics go to
 lptpipe/assets/efficientlpt-lite.check.json beside the checkpoint, with the checkpoint's sha256; then the
-same with the range-gated masks (RANGE_GATE), under "tracking_range_gate".
+same with the range-gated masks, under "tracking_range_gate", and with the later-view vote as well, under
+"tracking_range_gate_vote". The record names the stage overrides of each (RUNS), which the test reads.
 
     python benchmarks/record_shipped_metrics.py [--checkpoint lptpipe/assets/efficientlpt-lite.safetensors]
 """
@@ -30,7 +31,12 @@ from lptpipe.training.checkpointing import sha256  # noqa: E402
 from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings  # noqa: E402
 
 KEYS = ("PAT", "PQ", "TQ", "PTQ", "LSTQ", "mIoU")
-RANGE_GATE = ("infer.range_gate=0.5",)
+# One work folder, in this order: the gate reruns infer and after it, the vote only stitch.
+RUNS = {
+    "tracking": [],
+    "tracking_range_gate": ["infer.range_gate=0.5"],
+    "tracking_range_gate_vote": ["infer.range_gate=0.5", "stitch.later_view_vote=true"],
+}
 
 
 def shipped_check(checkpoint: Path, scratch: Path) -> dict:
@@ -39,8 +45,9 @@ def shipped_check(checkpoint: Path, scratch: Path) -> dict:
     reader = NuScenesReader(data, "v1.0-mini")
     scenes = reader.split_scene_names("mini_val")
     work = scratch / "work"
-    record = {"checkpoint_sha256": sha256(checkpoint), "dataset": {**MINI_FIXTURE, "split": "mini_val"}}
-    for name, extra in (("tracking", ()), ("tracking_range_gate", RANGE_GATE)):
+    record = {"checkpoint_sha256": sha256(checkpoint), "dataset": {**MINI_FIXTURE, "split": "mini_val"},
+              "overrides": RUNS}
+    for name, extra in RUNS.items():
         settings = RunSettings(dataroot=str(data), version="v1.0-mini", scenes=tuple(scenes),
                                overrides=("infer.backend=model", *extra), checkpoint=str(checkpoint))
         record_settings(work, settings)

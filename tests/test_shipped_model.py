@@ -14,7 +14,6 @@ from lptpipe.training.checkpointing import sha256
 from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings
 
 RECORD = DEFAULT_CHECKPOINT.with_suffix(".check.json")
-RANGE_GATE = ("infer.range_gate=0.5",)  # as benchmarks/record_shipped_metrics.py records it
 
 
 def test_the_shipped_checkpoint_is_installed_small_and_loads_on_the_cpu():
@@ -35,9 +34,12 @@ def test_the_shipped_model_reproduces_its_recorded_metrics(mini_root, tmp_path):
     assert record["dataset"] == {**MINI_FIXTURE, "split": "mini_val"}
     reader = NuScenesReader(mini_root, "v1.0-mini")
     scenes = reader.split_scene_names("mini_val")
-    # No checkpoint given: the run takes the shipped one.
-    # Then the same work folder with the range-gated masks: infer and the stages after it rerun.
-    for name, extra in (("tracking", ()), ("tracking_range_gate", RANGE_GATE)):
+    # No checkpoint given: the run takes the shipped one. Then the same work folder with the range-gated
+    # masks (infer and the stages after it rerun), then with the later-view vote as well (stitch reruns).
+    overrides = record["overrides"]
+    assert list(overrides) == ["tracking", "tracking_range_gate", "tracking_range_gate_vote"]
+    assert overrides["tracking"] == []
+    for name, extra in overrides.items():
         settings = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=tuple(scenes),
                                overrides=("infer.backend=model", *extra))
         record_settings(tmp_path / "work", settings)
