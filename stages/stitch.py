@@ -33,6 +33,17 @@ def members_of(group: pa.Table) -> list[tuple[int, np.ndarray, np.ndarray]]:
     return [(int(scan[a]), semantic[a:b], instance[a:b]) for a, b in zip(starts, ends, strict=True)]
 
 
+def write_in_order(out: RowGroupWriter, scans: list[tuple[int, np.ndarray]], written: int) -> int:
+    """Writes (scan index, labels) as the next row groups, which must be keyframes `written`, `written` + 1, ...;
+    returns the count written so far."""
+    for scan_index, label in scans:
+        if scan_index != written:
+            raise ValueError(f"stitch would write scan {scan_index} as keyframe {written}")
+        out.write({"label": label})
+        written += 1
+    return written
+
+
 def check_params(params: Mapping[str, Any]) -> None:
     StitchParams.from_mapping(params)
 
@@ -44,15 +55,6 @@ def run(ctx: StageContext) -> None:
     later = LaterViewVote(stitcher.num_scans - 1 if params.later_view_vote else 0)
     reused = 0
     written = 0
-
-    def write(scans: list[tuple[int, np.ndarray]]) -> None:
-        nonlocal written
-        for scan_index, label in scans:
-            if scan_index != written:
-                raise ValueError(f"stitch would write scan {scan_index} as keyframe {written}")
-            out.write({"label": label})
-            written += 1
-
     with (
         RowGroupReader(ctx.upstream_path("segregate"), segregate.SCHEMA) as src,
         RowGroupWriter(ctx.output, SCHEMA) as out,
@@ -61,12 +63,12 @@ def run(ctx: StageContext) -> None:
             stitched = stitcher.push(members_of(src.read_row_group(t)))
             if stitched.scan_index != t:
                 raise ValueError(f"triplet {t} ends with scan {stitched.scan_index}, expected scan {t}")
-            write(later.push(stitched.scan_index, stitched.members))
+            written = write_in_order(out, later.push(stitched.scan_index, stitched.members), written)
             for event in stitched.events:
                 reused += 1
                 if reused <= MAX_REUSE_NOTES:
                     ctx.note(event.message)
-        write(later.finish())
+        written = write_in_order(out, later.finish(), written)
     if reused > MAX_REUSE_NOTES:
         ctx.note(f"{reused} track ids in all were given again because a class ran out of its 999 ids")
 
