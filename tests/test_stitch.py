@@ -8,8 +8,8 @@ import pytest
 from lptpipe.errors import ConfigError
 from lptpipe.manifests import load_manifest
 from lptpipe.tracking.ids import IdReused, StitchError
-from lptpipe.tracking.later_views import LaterViewVote, has_track, vote_labels
-from lptpipe.tracking.stitch import StitchParams, TrackStitcher
+from lptpipe.tracking.later_views import LaterViewVote, vote_labels
+from lptpipe.tracking.stitch import StitchParams, TrackStitcher, has_track
 
 CAR, PED, TRUCK, ROAD, SIDEWALK = 4, 7, 10, 11, 13
 

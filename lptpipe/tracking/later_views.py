@@ -33,15 +33,9 @@ import numpy as np
 
 from lptpipe.errors import ConfigError
 from lptpipe.taxonomy import LABEL_DIVISOR, THING_CLASSES
+from lptpipe.tracking.stitch import has_track
 
-_FIRST_THING, _LAST_THING = THING_CLASSES[0], THING_CLASSES[-1]
-
-
-def has_track(label: np.ndarray) -> np.ndarray:
-    """Per point of a global panoptic labelling (class * 1000 + id): does it belong to a thing track?"""
-    label = label.astype(np.int64)
-    cls = label // LABEL_DIVISOR
-    return (cls >= _FIRST_THING) & (cls <= _LAST_THING) & (label % LABEL_DIVISOR > 0)
+_LAST_THING = THING_CLASSES[-1]
 
 
 def vote_labels(own: np.ndarray, later: Sequence[np.ndarray]) -> np.ndarray:

@@ -307,9 +307,14 @@ def _carry_lost_tracks(stored: np.ndarray, previous: np.ndarray, previous_tracks
     stored[carry] = previous[carry]
 
 
-def _thing_track_labels(label: np.ndarray) -> np.ndarray:
-    """Global labels as int64, 0 where a point belongs to no thing track (stuff, void, thing without id)."""
+def has_track(label: np.ndarray) -> np.ndarray:
+    """Per point of a global panoptic labelling (class * 1000 + id): does it belong to a thing track? (Not
+    stuff, void or a thing class without id.)"""
     label = label.astype(np.int64)
     cls = label // LABEL_DIVISOR
-    is_track = (cls >= _FIRST_THING) & (cls <= _LAST_THING) & (label % LABEL_DIVISOR > 0)
-    return np.where(is_track, label, 0)
+    return (cls >= _FIRST_THING) & (cls <= _LAST_THING) & (label % LABEL_DIVISOR > 0)
+
+
+def _thing_track_labels(label: np.ndarray) -> np.ndarray:
+    """Global labels as int64, 0 where a point belongs to no thing track."""
+    return np.where(has_track(label), label.astype(np.int64), 0)
