@@ -126,6 +126,36 @@ def unfinished_scenes(work_dir: Path, scenes: Sequence[str]) -> list[str]:
     return out
 
 
+# Stage parameters whose labels of scan k also read later scans: the challenge forbids future data in both of
+# its lidar tracks (docs/nuscenes.md), so a submission made with them is not admissible.
+FUTURE_DATA_PARAMS = (("stitch", "later_view_vote"),)
+
+
+def scenes_using_future_scans(work_dir: Path, scenes: Sequence[str]) -> dict[str, list[str]]:
+    """Scene -> the 'stage.param' settings of FUTURE_DATA_PARAMS its finished stages ran with (scenes with any)."""
+    found: dict[str, list[str]] = {}
+    for scene in scenes:
+        manifest = SceneManifest.load(Path(work_dir) / scene, scene)
+        for stage, param in FUTURE_DATA_PARAMS:
+            record = manifest.get(stage)
+            if record is not None and record.status == STATUS_DONE and record.params.get(param) is True:
+                found.setdefault(scene, []).append(f"{stage}.{param}")
+    return found
+
+
+def future_data_problem(work_dir: Path, found: Mapping[str, list[str]]) -> str:
+    """What is wrong with a submission made from these scenes (scenes_using_future_scans), in one message."""
+    settings = sorted({s for names in found.values() for s in names})
+    scenes = sorted(found)
+    shown = ", ".join(scenes[:5]) + (", ..." if len(scenes) > 5 else "")
+    overrides = " ".join(f"--set {s}=false" for s in settings)
+    return (
+        f"{work_dir}: {len(scenes)} scene(s) ({shown}) were labelled with {', '.join(settings)}, which reads "
+        f"later scans; the challenge forbids future data, so this submission would not be admissible. Rerun "
+        f"with `lptpipe run --work {work_dir} ... {overrides}` (only the stages after the change rerun)"
+    )
+
+
 def iter_scene_labels(work_dir: Path, reader: NuScenesReader, scene: str) -> Iterator[tuple[str, np.ndarray]]:
     """(lidar token, uint16 labels) of every keyframe of a finished scene, in keyframe order."""
     from lptpipe.pipeline.parquet_io import RowGroupReader, column_numpy

@@ -178,7 +178,8 @@ def test_the_oracle_at_the_lite_input_size_reruns_infer_on_and_scores_below_the_
     assert tracking() == native
 
 
-def test_the_later_view_vote_reruns_only_stitch_and_never_changes_stuff(oracle_run, mini_root, mini_reader):
+def test_the_later_view_vote_reruns_only_stitch_and_never_changes_stuff(oracle_run, mini_root, mini_reader,
+                                                                          tmp_path):
     def labels() -> dict[str, list[np.ndarray]]:
         return {s: [lab for _, lab in iter_scene_labels(oracle_run, mini_reader, s)] for s in VAL}
 
@@ -199,6 +200,14 @@ def test_the_later_view_vote_reruns_only_stitch_and_never_changes_stuff(oracle_r
     # in their pixel in one triplet (void there, or the neighbour's label from the KNN). 86 of 65,941 when
     # this was written, 29 of them void.
     assert 0 < changed < 0.01 * not_stuff
+    # The vote reads later scans, which the challenge forbids: submit refuses unless told it is for offline use.
+    results = tmp_path / "results"
+    submit = ["submit", "--work", oracle_run, "--split", "mini_val", "--out", results]
+    code, out = cli(*submit)
+    assert code == 2 and "stitch.later_view_vote" in out and "forbids future data" in out, out
+    assert "--set stitch.later_view_vote=false" in out and not results.exists()
+    code, out = cli(*submit, "--allow-future-data")
+    assert code == 0 and "warning:" in out and "submission written and valid" in out, out
     code, out = run_val(mini_root, oracle_run)
     assert code == 0 and "2 stage run(s), 10 up to date" in out, out
     assert all(np.array_equal(a, b) for s in VAL for a, b in zip(labels()[s], plain[s], strict=True))

@@ -47,7 +47,15 @@ def demo(
     from lptpipe.evaluation.evaluate import score
     from lptpipe.evaluation.table import render_table, render_tq_table
     from lptpipe.submission.report import render_problems
-    from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings, write_submission
+    from lptpipe.workdir import (
+        RunSettings,
+        WorkDirPredictions,
+        execute,
+        future_data_problem,
+        record_settings,
+        scenes_using_future_scans,
+        write_submission,
+    )
 
     data, work, results = directory / "data", directory / "work", directory / "results"
     version, split = "v1.0-mini", "mini_val"
@@ -81,6 +89,9 @@ def demo(
         typer.echo(render_problems(problems, results, split), err=True)
         raise typer.Exit(1)
     typer.echo(f"submission: {results} is valid ({sum(len(reader.scene(s)) for s in scenes)} keyframes)", err=True)
+    future = scenes_using_future_scans(work, scenes)
+    if future:
+        typer.echo(f"warning: {future_data_problem(work, future)}", err=True)
 
     evaluator = score(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking")
     metrics, by_class = evaluator.result(), evaluator.tq_by_class()

@@ -23,17 +23,34 @@ def submit(
             "Defaults: use_lidar=true, the others false.",
         ),
     ] = None,
+    allow_future_data: Annotated[
+        bool,
+        typer.Option(
+            "--allow-future-data",
+            help="Write it even where the run read later scans (stitch.later_view_vote): for offline use, "
+            "not for the challenge, which forbids future data.",
+        ),
+    ] = False,
 ) -> None:
     """Write <out>/panoptic/<split>/<lidar_token>_panoptic.npz for every keyframe of the split and
     <out>/<split>/submission.json, then validate the folder as the server and the devkit would.
 
     Every scene of the split must have finished in the work dir. Files of an earlier submission of the
     same split in <out> that this one does not write are removed, so the folder holds exactly one run.
+    A run whose labels read later scans (stitch.later_view_vote) is refused unless --allow-future-data:
+    the challenge forbids future data in both of its lidar tracks.
     """
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.submission.layout import check_task, parse_meta_overrides
     from lptpipe.submission.report import render_problems
-    from lptpipe.workdir import IncompleteRunError, load_settings, unfinished_scenes, write_submission
+    from lptpipe.workdir import (
+        IncompleteRunError,
+        future_data_problem,
+        load_settings,
+        scenes_using_future_scans,
+        unfinished_scenes,
+        write_submission,
+    )
 
     check_task(task)
     flags = parse_meta_overrides(meta or [])
@@ -52,6 +69,11 @@ def submit(
             f"{work}: {len(missing)} scene(s) of {split} have not finished: {', '.join(missing)}; "
             f"see `lptpipe status --work {work}`"
         )
+    future = scenes_using_future_scans(work, scenes)
+    if future and not allow_future_data:
+        raise ConfigError(future_data_problem(work, future) + ", or pass --allow-future-data for offline use")
+    if future:
+        typer.echo(f"warning: {future_data_problem(work, future)}", err=True)
     written, problems = write_submission(work, reader, scenes, out, split, task, flags)
     if written.stale:
         typer.echo(

@@ -30,7 +30,7 @@ The result depends only on which points each triplet groups together, not on the
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -69,7 +69,7 @@ class StitchParams:
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> StitchParams:
         """From a stage's parameter table; unknown keys are an error, missing ones take the defaults."""
-        known = {"iou_threshold", "min_overlap_points", "bridge_missed_triplet", "later_view_vote"}
+        known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ConfigError(f"stitch: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
