@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import tomllib
+from collections.abc import Mapping
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
@@ -25,6 +26,17 @@ def load_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: manifest not found") from e
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from e
+
+
+def dotted_items(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested tables flattened to 'section.key' -> leaf value, the names `--set` uses."""
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(dotted_items(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def load_manifest(name: str) -> dict[str, Any]:

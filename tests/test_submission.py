@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 from lptpipe.cli import app
 from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.errors import ConfigError
+from lptpipe.manifests import dotted_items
 from lptpipe.submission.layout import npz_path, parse_meta_overrides, submission_json_path, submission_meta
 from lptpipe.submission.validator import Problem, check_submission_json, validate_submission
 from lptpipe.submission.writer import SubmissionError, SubmissionWriter, encode_npz
@@ -458,16 +459,6 @@ def test_devkit_scores_the_written_ground_truth_perfectly(mini_reader, devkit_nu
         assert trk[metric] == pytest.approx(1.0), metric
 
 
-def flat(result: dict, prefix: str = "") -> dict[str, float]:
-    out: dict[str, float] = {}
-    for key, value in result.items():
-        if isinstance(value, dict):
-            out.update(flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def test_stitched_triplets_score_like_the_ground_truth(mini_reader, devkit_nusc, mini_truth, tmp_path):
     """Ground truth cut into triplets with fresh random local ids each time, stitched, scored by the devkit."""
     from lptpipe.tracking.stitch import TrackStitcher
@@ -494,7 +485,7 @@ def test_stitched_triplets_score_like_the_ground_truth(mini_reader, devkit_nusc,
     assert validate_submission(tmp_path / "stitched", mini_reader, MINI_SPLIT, task="tracking") == []
     truth = devkit_score(devkit_nusc, tmp_path / "truth", tmp_path / "o1", "tracking")
     ours = devkit_score(devkit_nusc, tmp_path / "stitched", tmp_path / "o2", "tracking")
-    assert flat(ours) == pytest.approx(flat(truth))
+    assert dotted_items(ours) == pytest.approx(dotted_items(truth))
     assert ours["tracking"]["all"]["TQ"] == pytest.approx(1.0)
     # The ids really were renumbered: per class from 1, not the ground truth's scene-wide counter.
     assert any(not np.array_equal(stitched[tok], lab) for frames in mini_truth for tok, lab in frames)

@@ -22,6 +22,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from lptpipe.errors import ConfigError
+from lptpipe.manifests import dotted_items
 from lptpipe.model.config import ModelConfig
 from lptpipe.model.efficientlpt import EfficientLPT, build_efficientlpt
 from lptpipe.model.normalisation import Normalisation
@@ -142,19 +143,9 @@ RETUNABLE_FIELDS = frozenset(
 )
 
 
-def _flat(d: Mapping, prefix: str = "") -> dict[str, object]:
-    out = {}
-    for key, value in d.items():
-        if isinstance(value, Mapping):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def config_differences(a: ModelConfig, b: ModelConfig) -> list[str]:
     """'field: a vs b' for every field (dotted) where two configs differ."""
-    fa, fb = _flat(a.to_dict()), _flat(b.to_dict())
+    fa, fb = dotted_items(a.to_dict()), dotted_items(b.to_dict())
     return [f"{k}: {fa.get(k)!r} vs {fb.get(k)!r}" for k in sorted(set(fa) | set(fb)) if fa.get(k) != fb.get(k)]
 
 
