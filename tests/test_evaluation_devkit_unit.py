@@ -378,3 +378,14 @@ def test_tq_by_class_needs_task_tracking() -> None:
     ev = ours_evaluator(_scenes(3, n_scenes=1, n_frames=2), "segmentation", 15)
     with pytest.raises(ConfigError, match="tracking"):
         ev.tq_by_class()
+
+
+def test_scores_read_between_adds_count_every_frame_added() -> None:
+    """The track table is built once per set of frames: reading TQ, then adding scenes, reads them too."""
+    scenes = _scenes(5, n_scenes=3, n_frames=6)
+    growing = PanopticEvaluator("tracking", 15)
+    for i, (name, frames) in enumerate(scenes):
+        for pred, gt in frames:
+            growing.add(name, segment_frame(pred, gt, G2C))
+        assert growing.result() == ours_result(scenes[: i + 1], "tracking", 15)
+        assert growing.tq_by_class() == ours_evaluator(scenes[: i + 1], "tracking", 15).tq_by_class()

@@ -86,6 +86,7 @@ class TrackingQuality:
         self._track_class: list[np.ndarray] = []   # its challenge class
         self._match: list[np.ndarray] = []         # matched pred label, or VOID
         self._pred_key: list[np.ndarray] = []      # scene * 2**15 + pred label, one per frame where it is big
+        self._table: _Tracks | None = None          # the track table of the frames added so far, once built
 
     def add(self, scene: str, frame: FrameSegments) -> None:
         s = self._scene_index.setdefault(scene, len(self._scene_index))
@@ -98,6 +99,7 @@ class TrackingQuality:
         self._track_class.append(frame.gt_class[big_gt])
         self._match.append(match[big_gt])
         self._pred_key.append(s * _KEY + frame.pred_label[frame.pred_area > self.min_points])
+        self._table = None
 
     def compute(self) -> float:
         """TQ; NaN when there is no track at all (the devkit raises ZeroDivisionError there)."""
@@ -117,6 +119,12 @@ class TrackingQuality:
         return _summary(tracks, every), classes
 
     def _tracks(self) -> _Tracks | None:
+        """The track table, built once per set of frames (compute and breakdown both read it)."""
+        if self._table is None:
+            self._table = self._build_tracks()
+        return self._table
+
+    def _build_tracks(self) -> _Tracks | None:
         if not self._track_key:
             return None
         keys = np.concatenate(self._track_key)
