@@ -151,8 +151,9 @@ def future_data_problem(work_dir: Path, found: Mapping[str, list[str]]) -> str:
     overrides = " ".join(f"--set {s}=false" for s in settings)
     return (
         f"{work_dir}: {len(scenes)} scene(s) ({shown}) were labelled with {', '.join(settings)}, which reads "
-        f"later scans; the challenge forbids future data, so this submission would not be admissible. Rerun "
-        f"with `lptpipe run --work {work_dir} ... {overrides}` (only the stages after the change rerun)"
+        f"later scans; the challenge forbids future data, so a submission of these labels would not be "
+        f"admissible. Rerun with `lptpipe run --work {work_dir} ... {overrides}` (only the stages after the "
+        f"change rerun)"
     )
 
 

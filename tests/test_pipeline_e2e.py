@@ -208,6 +208,8 @@ def test_the_later_view_vote_reruns_only_stitch_and_never_changes_stuff(oracle_r
     assert "--set stitch.later_view_vote=false" in out and not results.exists()
     code, out = cli(*submit, "--allow-future-data")
     assert code == 0 and "warning:" in out and "submission written and valid" in out, out
+    code, out = cli("eval", "--work", oracle_run, "--split", "mini_val", "--out", tmp_path / "m.json", "--no-progress")
+    assert code == 0 and "note: offline figures" in out and "PAT" in out, out
     code, out = run_val(mini_root, oracle_run)
     assert code == 0 and "2 stage run(s), 10 up to date" in out, out
     assert all(np.array_equal(a, b) for s in VAL for a, b in zip(labels()[s], plain[s], strict=True))
