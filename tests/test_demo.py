@@ -43,6 +43,12 @@ def test_demo_makes_the_data_runs_submits_scores_and_reruns_only_what_a_set_chan
     assert code == 0, out
     assert "2 scene(s): 6 stage run(s), 6 up to date" in out
     assert json.loads((demo / "metrics.json").read_text()) != first
+    assert "warning:" not in out
+
+    # The later-view vote reads later scans: the demo still submits and scores, and says it is not admissible.
+    code, out = _demo(demo, "--backend", "oracle", "--set", "backproject.k=1", "--set", "stitch.later_view_vote=true")
+    assert code == 0 and "2 scene(s): 2 stage run(s), 10 up to date" in out, out
+    assert "warning:" in out and "stitch.later_view_vote" in out and "forbids future data" in out
 
 
 def test_a_bad_set_stops_the_demo_before_any_data_is_made(tmp_path):
