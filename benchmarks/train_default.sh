@@ -27,6 +27,8 @@
 #   CYCLES ["1800:1150,1580 1800:1150,1580 1200:770,1055 800:512,704 1400:896,1232
 #                                       1500:960,1320:model.rpn.pos_iou_thresh=0.5
 #                                       1000:640,880:model.rpn.pos_iou_thresh=0.5
+#                                       1000:640,880:model.rpn.pos_iou_thresh=0.5
+#                                       1000:640,880:model.rpn.pos_iou_thresh=0.5
 #                                       1000:640,880:model.rpn.pos_iou_thresh=0.5"]
 #                                       the cycles after the first, each ITERATIONS:LR_STEPS (the steps at 64 %
 #                                       and 88 % of it, as the protocol's), optionally :KEY=VALUE+KEY=VALUE, the
@@ -50,7 +52,7 @@ BATCH=${BATCH:-}
 LR_STEPS=${LR_STEPS:-}
 SETS=${SETS:-}
 DEVICE=${DEVICE:-cpu}
-CYCLES=${CYCLES-1800:1150,1580 1800:1150,1580 1200:770,1055 800:512,704 1400:896,1232 1500:960,1320:model.rpn.pos_iou_thresh=0.5 1000:640,880:model.rpn.pos_iou_thresh=0.5 1000:640,880:model.rpn.pos_iou_thresh=0.5}
+CYCLES=${CYCLES-1800:1150,1580 1800:1150,1580 1200:770,1055 800:512,704 1400:896,1232 1500:960,1320:model.rpn.pos_iou_thresh=0.5 1000:640,880:model.rpn.pos_iou_thresh=0.5 1000:640,880:model.rpn.pos_iou_thresh=0.5 1000:640,880:model.rpn.pos_iou_thresh=0.5 1000:640,880:model.rpn.pos_iou_thresh=0.5}
 INSTALL=${INSTALL:-1}
 PYTHON=${PYTHON:-python}
 lptpipe() { "$PYTHON" -m lptpipe.cli "$@"; }
