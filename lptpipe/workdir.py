@@ -131,8 +131,9 @@ def unfinished_scenes(work_dir: Path, scenes: Sequence[str]) -> list[str]:
 FUTURE_DATA_PARAMS = (("stitch", "later_view_vote"),)
 
 
-def scenes_using_future_scans(work_dir: Path, scenes: Sequence[str]) -> dict[str, list[str]]:
-    """Scene -> the 'stage.param' settings of FUTURE_DATA_PARAMS its finished stages ran with (scenes with any)."""
+def future_data_problem(work_dir: Path, scenes: Sequence[str]) -> str | None:
+    """None if no finished stage of these scenes ran with a setting of FUTURE_DATA_PARAMS (as its manifest
+    records it); otherwise what is wrong with submitting their labels, in one message."""
     found: dict[str, list[str]] = {}
     for scene in scenes:
         manifest = SceneManifest.load(Path(work_dir) / scene, scene)
@@ -140,17 +141,14 @@ def scenes_using_future_scans(work_dir: Path, scenes: Sequence[str]) -> dict[str
             record = manifest.get(stage)
             if record is not None and record.status == STATUS_DONE and record.params.get(param) is True:
                 found.setdefault(scene, []).append(f"{stage}.{param}")
-    return found
-
-
-def future_data_problem(work_dir: Path, found: Mapping[str, list[str]]) -> str:
-    """What is wrong with a submission made from these scenes (scenes_using_future_scans), in one message."""
+    if not found:
+        return None
     settings = sorted({s for names in found.values() for s in names})
-    scenes = sorted(found)
-    shown = ", ".join(scenes[:5]) + (", ..." if len(scenes) > 5 else "")
+    named = sorted(found)
+    shown = ", ".join(named[:5]) + (", ..." if len(named) > 5 else "")
     overrides = " ".join(f"--set {s}=false" for s in settings)
     return (
-        f"{work_dir}: {len(scenes)} scene(s) ({shown}) were labelled with {', '.join(settings)}, which reads "
+        f"{work_dir}: {len(named)} scene(s) ({shown}) were labelled with {', '.join(settings)}, which reads "
         f"later scans; the challenge forbids future data, so a submission of these labels would not be "
         f"admissible. Rerun with `lptpipe run --work {work_dir} ... {overrides}` (only the stages after the "
         f"change rerun)"

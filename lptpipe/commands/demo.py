@@ -53,7 +53,6 @@ def demo(
         execute,
         future_data_problem,
         record_settings,
-        scenes_using_future_scans,
         write_submission,
     )
 
@@ -89,9 +88,9 @@ def demo(
         typer.echo(render_problems(problems, results, split), err=True)
         raise typer.Exit(1)
     typer.echo(f"submission: {results} is valid ({sum(len(reader.scene(s)) for s in scenes)} keyframes)", err=True)
-    future = scenes_using_future_scans(work, scenes)
+    future = future_data_problem(work, scenes)
     if future:
-        typer.echo(f"warning: {future_data_problem(work, future)}", err=True)
+        typer.echo(f"warning: {future}", err=True)
 
     evaluator = score(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking")
     metrics, by_class = evaluator.result(), evaluator.tq_by_class()

@@ -91,7 +91,7 @@ def eval_command(
         predictions = SubmissionFolder(results, split)
         source = str(results)
     else:
-        from lptpipe.workdir import WorkDirPredictions, future_data_problem, load_settings, scenes_using_future_scans
+        from lptpipe.workdir import WorkDirPredictions, future_data_problem, load_settings
 
         if data is not None or version is not None:
             raise ConfigError("--work scores the dataset its run used: leave out --data and --version")
@@ -103,9 +103,9 @@ def eval_command(
         if not_run:
             raise ConfigError(f"{work}: {len(not_run)} scene(s) of {split} were never run here: {', '.join(not_run)}")
         predictions = WorkDirPredictions(work, reader, scenes)
-        future = scenes_using_future_scans(work, scenes)
+        future = future_data_problem(work, scenes)
         if future:
-            typer.echo(f"note: offline figures. {future_data_problem(work, future)}", err=True)
+            typer.echo(f"note: offline figures. {future}", err=True)
         scored_task = task or "tracking"
         out = out if out is not None else Path(work) / f"metrics-{split}-{scored_task}.json"
         source = str(work)

@@ -47,7 +47,6 @@ def submit(
         IncompleteRunError,
         future_data_problem,
         load_settings,
-        scenes_using_future_scans,
         unfinished_scenes,
         write_submission,
     )
@@ -69,11 +68,11 @@ def submit(
             f"{work}: {len(missing)} scene(s) of {split} have not finished: {', '.join(missing)}; "
             f"see `lptpipe status --work {work}`"
         )
-    future = scenes_using_future_scans(work, scenes)
+    future = future_data_problem(work, scenes)
     if future and not allow_future_data:
-        raise ConfigError(future_data_problem(work, future) + ", or pass --allow-future-data for offline use")
+        raise ConfigError(future + ", or pass --allow-future-data for offline use")
     if future:
-        typer.echo(f"warning: {future_data_problem(work, future)}", err=True)
+        typer.echo(f"warning: {future}", err=True)
     written, problems = write_submission(work, reader, scenes, out, split, task, flags)
     if written.stale:
         typer.echo(
