@@ -70,6 +70,18 @@ def invert_transform(transform: np.ndarray) -> np.ndarray:
     return out
 
 
+def yaw_mirror_transform(yaw: float, mirror: bool) -> np.ndarray:
+    """4x4 matrix that mirrors x -> -x (when `mirror`) and then rotates by `yaw` radians about +z.
+
+    In the lidar frame (x right, y forward: lptpipe.geometry.projection's azimuth atan2(x, y)) the mirror
+    swaps left for right. Both keep every point's range and elevation, so the spherical projection of the
+    result is the same scan seen from another heading (a column shift) or mirrored (a column flip).
+    """
+    out = np.eye(4, dtype=np.float64)
+    out[:3, :3] = quaternion_to_matrix(yaw_to_quaternion(yaw)) @ np.diag([-1.0 if mirror else 1.0, 1.0, 1.0])
+    return out
+
+
 def transform_points(transform: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (N, 3) points; float64 arithmetic, result in the input dtype."""
     xyz = np.asarray(xyz)

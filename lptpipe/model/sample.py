@@ -14,6 +14,7 @@ import numpy as np
 from lptpipe.data.nuscenes import Scene
 from lptpipe.geometry.accumulate import MemberScan, merge_scans, triplet_members
 from lptpipe.geometry.projection import ProjectionParams, project_points
+from lptpipe.geometry.transforms import transform_points
 from lptpipe.inference.oracle import oracle_panoptic, oracle_rng
 from lptpipe.inference.panoptic import PanopticImage
 
@@ -27,12 +28,15 @@ def triplet_sample(
     project_params: ProjectionParams,
     num_scans: int = 3,
     rng: np.random.Generator | None = None,
+    view: np.ndarray | None = None,
 ) -> tuple[np.ndarray, PanopticImage]:
     """(image (5, H, W) float32 [range, intensity, x, y, z], panoptic PanopticImage (H, W)) of keyframe t.
 
     reader_scene: a Scene of lptpipe.data.nuscenes.NuScenesReader, with panoptic ground truth.
     rng: renumbers the local instance ids (the oracle's rule); None draws them from oracle_rng(0, scene,
     keyframe), so the same triplet always gets the same ids.
+    view: a 4x4 transform applied to the merged points before projection (training augmentation, e.g.
+    lptpipe.geometry.transforms.yaw_mirror_transform); None projects them as the pipeline does.
     """
     keyframes = reader_scene.keyframes
     if not 0 <= keyframe_index < len(keyframes):
@@ -44,7 +48,8 @@ def triplet_sample(
         members.append(MemberScan(cloud.points, cloud.valid, scan.sensor_to_ego, scan.ego_to_global))
         labels.append(scan.load_panoptic())
     triplet = merge_scans(members)
-    points = np.concatenate((triplet.xyz, triplet.intensity[:, None]), axis=1)
+    xyz = triplet.xyz if view is None else transform_points(view, triplet.xyz)
+    points = np.concatenate((xyz, triplet.intensity[:, None]), axis=1)
     projection = project_points(points, triplet.valid, project_params)
     if rng is None:
         rng = oracle_rng(DEFAULT_ORACLE_SEED, reader_scene.name, keyframe_index)

@@ -13,6 +13,7 @@ from lptpipe.training.schedule import LearningRateSchedule
 
 TRAINING_MANIFEST = "training.toml"
 AMP_MODES = ("bf16", "fp16", "none")
+AUGMENTATION_FIELDS = ("augment_yaw", "augment_mirror")
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,10 @@ class TrainingConfig:
     checkpoint_every: int
     normalisation_samples: int
     seed: int
+    # Not in the paper's protocol (the released EfficientLPS configures no augmentation), so off unless a
+    # table or --set turns them on; runs from before these fields read them as off.
+    augment_yaw: bool = False  # rotate each training triplet by a uniform random heading
+    augment_mirror: bool = False  # mirror each training triplet left for right with probability 1/2
 
     def __post_init__(self) -> None:
         positive = ("iterations", "batch_size", "checkpoint_every", "normalisation_samples")
@@ -50,6 +55,9 @@ class TrainingConfig:
             raise ConfigError(f"training.amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"training.seed must be a non-negative integer, got {self.seed!r}")
+        for name in AUGMENTATION_FIELDS:
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"training.{name} must be true or false, got {getattr(self, name)!r}")
         self.schedule()  # validates the schedule fields
 
     def schedule(self) -> LearningRateSchedule:
@@ -70,7 +78,7 @@ class TrainingConfig:
     def from_dict(cls, d: Mapping[str, Any], source: str = "training config") -> TrainingConfig:
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(names))
-        missing = [n for n in names if n not in d]
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in d and f.default is dataclasses.MISSING]
         if unknown:
             raise ConfigError(f"{source}: unknown training parameter(s) {', '.join(unknown)}")
         if missing:

@@ -7,7 +7,9 @@ network's input size, and turned into a TrainingTarget by build_target.
 
 The order is an endless stream of epochs; epoch e is a permutation of the samples drawn from
 default_rng([seed, e]). Batch i is the stream positions i*B .. i*B+B-1, so the data order is a pure
-function of (seed, batch size, iteration): a resumed run continues it exactly.
+function of (seed, batch size, iteration): a resumed run continues it exactly. The optional augmentation
+(a random heading and a left-right mirror of the triplet's points, before projection) is drawn from the
+stream position too, so it resumes exactly as well.
 """
 
 from __future__ import annotations
@@ -21,9 +23,12 @@ import torch
 from lptpipe.data.nuscenes import NuScenesReader, Scene
 from lptpipe.errors import DatasetError
 from lptpipe.geometry.projection import ProjectionParams
+from lptpipe.geometry.transforms import yaw_mirror_transform
 
 # Splits whose scenes have no panoptic ground truth in any nuScenes release.
 SPLITS_WITHOUT_GROUND_TRUTH = ("test",)
+# Keeps the augmentation's random stream apart from the sample order's (default_rng([seed, epoch])).
+AUGMENTATION_STREAM = 0x61756776
 
 
 @dataclass(frozen=True, order=True)
@@ -79,8 +84,31 @@ class SampleOrder:
         return {"position": iteration * batch_size, "epoch": epoch, "offset": offset}
 
 
+@dataclass(frozen=True)
+class ViewAugmentation:
+    """A random heading (uniform) and left-right mirror (probability 1/2) per stream position.
+
+    Both are symmetries of a spinning lidar's scan: they move or flip columns of the range image and keep
+    every point's range, elevation and ring. Each position draws both numbers whichever are on, so turning
+    one on does not change the other's draws.
+    """
+
+    yaw: bool
+    mirror: bool
+    seed: int
+
+    def view(self, position: int) -> np.ndarray | None:
+        """The 4x4 transform of the sample at stream `position`; None when neither is on."""
+        if not (self.yaw or self.mirror):
+            return None
+        rng = np.random.default_rng([self.seed, AUGMENTATION_STREAM, position])
+        heading, flip = float(rng.uniform(-np.pi, np.pi)), bool(rng.random() < 0.5)
+        return yaw_mirror_transform(heading if self.yaw else 0.0, flip and self.mirror)
+
+
 class BatchPlan(torch.utils.data.Sampler):
-    """The batches of iterations start .. stop-1, as index lists (a DataLoader batch_sampler)."""
+    """The batches of iterations start .. stop-1, as lists of (sample index, stream position) (a DataLoader
+    batch_sampler): the position draws the sample's augmentation."""
 
     def __init__(self, order: SampleOrder, batch_size: int, start: int, stop: int) -> None:
         self.order = order
@@ -88,9 +116,11 @@ class BatchPlan(torch.utils.data.Sampler):
         self.start = start
         self.stop = stop
 
-    def __iter__(self) -> Iterator[list[int]]:
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
         for iteration in range(self.start, self.stop):
-            yield self.order.batch(iteration, self.batch_size)
+            first = iteration * self.batch_size
+            indices = self.order.batch(iteration, self.batch_size)
+            yield [(index, first + k) for k, index in enumerate(indices)]
 
     def __len__(self) -> int:
         return max(0, self.stop - self.start)
@@ -99,7 +129,9 @@ class BatchPlan(torch.utils.data.Sampler):
 class TripletDataset(torch.utils.data.Dataset):
     """Sample i -> (image (5, h, w) float32 tensor, TrainingTarget) at the network's input size.
 
-    `normalisation` may be set after construction (the statistics are computed from native_image()).
+    `normalisation` may be set after construction (the statistics are computed from native_image(), never
+    augmented). dataset[(i, position)] is sample i under the augmentation of stream `position`; dataset[i]
+    and a dataset without augmentation give the triplet as the pipeline sees it.
     """
 
     def __init__(
@@ -110,6 +142,7 @@ class TripletDataset(torch.utils.data.Dataset):
         num_scans: int,
         input_size: tuple[int, int],
         normalisation=None,
+        augmentation: ViewAugmentation | None = None,
     ) -> None:
         self.reader = reader
         self.keys = list(keys)
@@ -117,6 +150,7 @@ class TripletDataset(torch.utils.data.Dataset):
         self.num_scans = num_scans
         self.input_size = input_size
         self.normalisation = normalisation
+        self.augmentation = augmentation
         self._scenes: dict[str, Scene] = {}
 
     def __len__(self) -> int:
@@ -127,24 +161,29 @@ class TripletDataset(torch.utils.data.Dataset):
             self._scenes[name] = self.reader.scene(name)
         return self._scenes[name]
 
-    def triplet(self, index: int):
-        """(native image (5, H, W), PanopticImage (H, W)) of sample `index`: the pipeline's own triplet."""
+    def triplet(self, index: int, view: np.ndarray | None = None):
+        """(native image (5, H, W), PanopticImage (H, W)) of sample `index`: the pipeline's own triplet,
+        its points moved by the 4x4 `view` first where one is given."""
         from lptpipe.model.sample import triplet_sample
 
         key = self.keys[index]
-        return triplet_sample(self._scene(key.scene), key.keyframe, self.projection, num_scans=self.num_scans)
+        return triplet_sample(
+            self._scene(key.scene), key.keyframe, self.projection, num_scans=self.num_scans, view=view
+        )
 
     def native_image(self, index: int) -> np.ndarray:
         """(5, H, W) float32 native range image of sample `index` (empty pixels: range -1)."""
         return self.triplet(index)[0]
 
-    def __getitem__(self, index: int):
+    def __getitem__(self, item: int | tuple[int, int]):
         from lptpipe.model.preprocess import prepare_image, resize_panoptic
         from lptpipe.model.targets import build_target
 
         if self.normalisation is None:
             raise RuntimeError("TripletDataset: set the normalisation before reading samples")
-        native, panoptic = self.triplet(index)
+        index, position = item if isinstance(item, tuple) else (item, None)
+        view = None if self.augmentation is None or position is None else self.augmentation.view(position)
+        native, panoptic = self.triplet(index, view)
         image = prepare_image(native, self.normalisation, self.input_size)
         semantic, instance = resize_panoptic(panoptic, self.input_size)
         return image, build_target(semantic, instance)
@@ -156,7 +195,7 @@ def collate(batch: list) -> tuple[torch.Tensor, list]:
 
 
 def _worker_init(_worker_id: int) -> None:
-    # The samples are pure functions of their key (no random augmentation), so workers need no seeding;
+    # The samples are pure functions of their key and stream position, so workers need no seeding;
     # one thread each keeps N workers from oversubscribing the cores the training step uses.
     torch.set_num_threads(1)
 
@@ -172,8 +211,8 @@ def batches(
     """
     plan = BatchPlan(order, batch_size, start, stop)
     if workers == 0:
-        for indices in plan:
-            yield collate([dataset[i] for i in indices])
+        for draws in plan:
+            yield collate([dataset[draw] for draw in draws])
         return
     loader = torch.utils.data.DataLoader(
         dataset,

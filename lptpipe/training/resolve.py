@@ -21,7 +21,7 @@ from lptpipe.errors import ConfigError
 from lptpipe.geometry.accumulate import check_num_scans
 from lptpipe.manifests import load_manifest
 from lptpipe.pipeline.params import apply_overrides
-from lptpipe.training.config import TrainingConfig, load_training_config
+from lptpipe.training.config import AUGMENTATION_FIELDS, TrainingConfig, load_training_config
 from lptpipe.training.loop import TrainingSetup, resolve_device
 from lptpipe.training.run_dir import check_fresh_out, check_same_run, read_run
 
@@ -76,7 +76,7 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
     from lptpipe.model.checkpoint import config_differences, read_checkpoint_config, weight_differences
     from lptpipe.model.config import ModelConfig, load_model_config
     from lptpipe.training.checkpointing import sha256 as ckpt_sha256
-    from lptpipe.training.data import TripletDataset, split_samples
+    from lptpipe.training.data import TripletDataset, ViewAugmentation, split_samples
 
     out = Path(options.out)
     saved = read_run(out)
@@ -169,7 +169,8 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
             reschedule = check_reschedule(out, TrainingConfig.from_dict(saved["training"], str(out / "run.json")),
                                           training)
     dataset = TripletDataset(
-        reader, keys, projection, num_scans, (model_config.input_height, model_config.input_width)
+        reader, keys, projection, num_scans, (model_config.input_height, model_config.input_width),
+        augmentation=ViewAugmentation(training.augment_yaw, training.augment_mirror, training.seed),
     )
     setup = TrainingSetup(
         out=out,
@@ -190,7 +191,12 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
 
 
 def _training_identity(training: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in training.items() if k not in NOT_IDENTITY + SCHEDULE_LENGTH}
+    # An augmentation that is off is left out, so runs from before the option keep their identity.
+    return {
+        k: v
+        for k, v in training.items()
+        if k not in NOT_IDENTITY + SCHEDULE_LENGTH and not (k in AUGMENTATION_FIELDS and v is False)
+    }
 
 
 def check_reschedule(out: Path, saved: TrainingConfig, now: TrainingConfig) -> dict[str, Any] | None:
