@@ -79,6 +79,14 @@ def range_gate(params: Mapping[str, Any]) -> dict[str, float]:
     return out
 
 
+def flip_test(params: Mapping[str, Any]) -> bool:
+    """infer.flip_test, true or false (ConfigError otherwise)."""
+    value = params["flip_test"]
+    if not isinstance(value, bool):
+        raise ConfigError(f"infer.flip_test must be true or false, got {value!r}")
+    return value
+
+
 def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> InferenceBackend:
     if backend_name(params) == "oracle":
         return OracleBackend(seed=int(params["seed"]), input_size=check_input_size(params["oracle_input_size"]))
@@ -90,6 +98,7 @@ def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> Inf
         autocast=bool(params["autocast"]),
         fusion=fusion_overrides(params),
         range_gate=range_gate(params),
+        flip_test=flip_test(params),
     )
 
 
@@ -104,6 +113,7 @@ def check_params(params: Mapping[str, Any]) -> None:
     check_input_size(params["oracle_input_size"])
     fusion_overrides(params)  # the oracle ignores them, but a value out of range is wrong on any backend
     range_gate(params)
+    flip_test(params)
     if backend == "model":
         from lptpipe.inference.model_backend import parse_device
 

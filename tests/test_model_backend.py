@@ -19,10 +19,12 @@ from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.model_backend import ModelBackend, prediction_to_native, resolve_checkpoint
 from lptpipe.inference.panoptic import compact_instances
-from lptpipe.model.checkpoint import save_checkpoint
+from lptpipe.model.checkpoint import load_checkpoint, save_checkpoint
 from lptpipe.model.config import load_model_config
 from lptpipe.model.efficientlpt import PanopticPrediction, build_efficientlpt
+from lptpipe.model.flip_test import mirror_range_image, unmirror_detection
 from lptpipe.model.normalisation import normalisation_from_images
+from lptpipe.model.preprocess import prepare_image
 from lptpipe.model.sample import triplet_sample
 from lptpipe.pipeline.params import load_stage_defaults
 
@@ -235,6 +237,38 @@ def test_the_range_gate_redraws_masks_for_a_run(samples, checkpoint: Path) -> No
     assert sum(p.num_instances for p in first) > 0
     with pytest.raises(ValueError, match="unknown range gate setting 'depth'"):
         ModelBackend.from_checkpoint(str(checkpoint), range_gate={"depth": 1.0})
+
+
+def test_mirror_is_its_own_inverse_through_the_network(samples, checkpoint: Path) -> None:
+    """The mirror test of the mirrored scan is the mirror test of the scan, mirrored: both views are treated
+    alike and the merge flips back to the right coordinates."""
+    model = load_checkpoint(checkpoint).eval()
+    native = samples[1][0]
+    image = prepare_image(native, model.normalisation, model.input_size)[None]
+    mirrored = prepare_image(mirror_range_image(native), model.normalisation, model.input_size)[None]
+    with torch.no_grad():
+        logits, (found,) = model.detect_mirrored(image, mirrored)
+        logits_m, (found_m,) = model.detect_mirrored(mirrored, image)
+    assert found["boxes"].shape[0] > 0
+    torch.testing.assert_close(logits, logits_m.flip(-1), atol=1e-4, rtol=1e-4)
+    back = unmirror_detection(found_m, model.input_size[1])
+    order, order_m = torch.argsort(found["scores"]), torch.argsort(back["scores"])
+    torch.testing.assert_close(found["scores"][order], back["scores"][order_m], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(found["boxes"][order], back["boxes"][order_m], atol=1e-3, rtol=1e-4)
+
+
+def test_the_mirror_test_merges_both_views_for_a_run(samples, checkpoint: Path) -> None:
+    batch = triplet_inputs(samples, [1, 4])
+    plain = ModelBackend.from_checkpoint(str(checkpoint), fusion={"overlap_thresh": 1.0})
+    both = ModelBackend.from_checkpoint(str(checkpoint), fusion={"overlap_thresh": 1.0}, flip_test=True)
+    first, second, alone = both.infer(batch), both.infer(batch), plain.infer(batch)
+    for a, b in zip(first, second, strict=True):
+        assert np.array_equal(a.semantic, b.semantic) and np.array_equal(a.instance, b.instance)
+    assert any(not np.array_equal(a.semantic, b.semantic) for a, b in zip(alone, first, strict=True))
+    assert sum(p.num_instances for p in first) > 0
+    for prediction, item in zip(first, batch, strict=True):
+        assert prediction.semantic.shape == item.image.shape[1:]
+        assert np.all(prediction.semantic[item.image[0] < 0] == 0)  # empty pixels stay void
 
 
 def test_fusion_constants_can_be_replaced_for_a_run(samples, checkpoint: Path) -> None:

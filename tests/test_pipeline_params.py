@@ -148,6 +148,17 @@ def test_each_stage_checks_its_parameters_before_any_scene_runs(override, messag
     assert message in str(raised.value)
 
 
+def test_the_mirror_test_setting_must_be_a_bool_wherever_it_comes_from():
+    assert load_stage_defaults()["infer"]["flip_test"] is False  # the method has no mirror test
+    with pytest.raises(ConfigError, match=r"infer\.flip_test='1': expected a bool"):
+        apply_overrides(load_stage_defaults(), ["infer.flip_test=1"])
+    params = load_stage_defaults()
+    params["infer"]["flip_test"] = 1  # e.g. a hand-edited manifest
+    with pytest.raises(ConfigError, match=r"infer\.flip_test must be true or false, got 1"):
+        check_stage_params(STAGES, params)
+    check_stage_params(STAGES, apply_overrides(load_stage_defaults(), ["infer.flip_test=true"]))
+
+
 def test_a_fusion_constant_out_of_range_is_refused_on_the_oracle_backend_too():
     # The oracle ignores the fusion, but [2] is wrong whatever runs, and a run that later switches to the
     # model backend must not find a bad value recorded.

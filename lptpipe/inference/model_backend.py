@@ -25,6 +25,7 @@ from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.panoptic import PanopticImage
 from lptpipe.model.checkpoint import load_checkpoint
 from lptpipe.model.efficientlpt import EfficientLPT, PanopticPrediction
+from lptpipe.model.flip_test import mirror_range_image
 from lptpipe.model.preprocess import panoptic_to_native, prepare_image
 from lptpipe.model.range_gate import input_ranges
 
@@ -90,12 +91,18 @@ class ModelBackend:
     name = "model"
 
     def __init__(
-        self, model: EfficientLPT, checkpoint: Path, device: str | torch.device = "cpu", autocast: bool = False
+        self,
+        model: EfficientLPT,
+        checkpoint: Path,
+        device: str | torch.device = "cpu",
+        autocast: bool = False,
+        flip_test: bool = False,
     ) -> None:
         self.device = check_device(str(device), autocast)
         self.model = model.to(self.device).eval()
         self.checkpoint = Path(checkpoint)
         self.autocast = bool(autocast)
+        self.flip_test = bool(flip_test)  # also run the mirrored scans (lptpipe.model.flip_test)
 
     @classmethod
     def from_checkpoint(
@@ -106,10 +113,12 @@ class ModelBackend:
         autocast: bool = False,
         fusion: Mapping[str, float] | None = None,
         range_gate: Mapping[str, float] | None = None,
+        flip_test: bool = False,
     ) -> ModelBackend:
         """fusion: panoptic fusion constants that replace the checkpoint's for this run (stages/infer.py
         fusion_overrides reads them from the stage parameters); range_gate: PanopticFusion's range_gate and
-        range_gate_fill_width (metres; range_gate 0, the default: the network's own masks)."""
+        range_gate_fill_width (metres; range_gate 0, the default: the network's own masks); flip_test: merge
+        the predictions of the mirrored scans too (lptpipe.model.flip_test)."""
         checkpoint = resolve_checkpoint(path)
         target = check_device(device, autocast)  # before loading, so a bad setting fails fast
         model = load_checkpoint(checkpoint, device=target)
@@ -119,7 +128,7 @@ class ModelBackend:
             if name not in ("range_gate", "range_gate_fill_width"):
                 raise ValueError(f"unknown range gate setting {name!r}")
             setattr(model.fusion, name, float(value))
-        return cls(model, checkpoint, target, autocast)
+        return cls(model, checkpoint, target, autocast, flip_test)
 
     def needs_ground_truth(self) -> bool:
         return False
@@ -134,10 +143,14 @@ class ModelBackend:
         images = torch.stack(
             [prepare_image(item.image, model.normalisation, model.input_size) for item in batch]
         ).to(self.device)
-        ranges = None
+        ranges = mirrored = None
         if model.fusion.range_gate > 0:
             ranges = torch.stack([input_ranges(item.image, model.input_size) for item in batch]).to(self.device)
+        if self.flip_test:
+            mirrored = torch.stack(
+                [prepare_image(mirror_range_image(item.image), model.normalisation, model.input_size) for item in batch]
+            ).to(self.device)
         precision = torch.autocast("cuda", dtype=torch.bfloat16) if self.autocast else contextlib.nullcontext()
         with torch.no_grad(), precision:
-            predictions = model(images, ranges=ranges)
+            predictions = model(images, ranges=ranges, mirrored=mirrored)
         return [prediction_to_native(p, item.image) for p, item in zip(predictions, batch, strict=True)]

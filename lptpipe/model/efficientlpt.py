@@ -20,6 +20,7 @@ from lptpipe.model.anchor_utils import AnchorGenerator
 from lptpipe.model.box_coder import BoxCoder
 from lptpipe.model.config import ModelConfig
 from lptpipe.model.dense import DenseOutput, EfficientLPTDense, efficientlpt_dense
+from lptpipe.model.flip_test import merge_mirrored
 from lptpipe.model.fusion import PanopticFusion, PanopticFusionResult
 from lptpipe.model.htc import HybridTaskCascade, build_htc
 from lptpipe.model.matcher import MaxIoUMatcher
@@ -105,13 +106,18 @@ class EfficientLPT(nn.Module):
         images: torch.Tensor,
         targets: Sequence[TrainingTarget] | None = None,
         ranges: torch.Tensor | None = None,
+        mirrored: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor] | list[PanopticPrediction]:
         """Training: the losses for targets. Evaluation: one prediction per image; ranges (B, h, w), the images'
-        ranges at the input size (range_gate.input_ranges), are needed where the fusion gates masks by range."""
+        ranges at the input size (range_gate.input_ranges), are needed where the fusion gates masks by range;
+        mirrored, the images of the mirrored scans, adds the mirror test (detect_mirrored)."""
         if self.training:
             self._check_images(images)
             return self._losses(self.dense(images), tuple(images.shape[-2:]), targets)
-        semantic_logits, detections = self.detect(images)
+        if mirrored is None:
+            semantic_logits, detections = self.detect(images)
+        else:
+            semantic_logits, detections = self.detect_mirrored(images, mirrored)
         if ranges is not None and ranges.shape[0] != images.shape[0]:
             raise ValueError(f"{ranges.shape[0]} range images for a batch of {images.shape[0]} images")
         per_image = [None] * len(detections) if ranges is None else list(ranges)
@@ -134,6 +140,20 @@ class EfficientLPT(nn.Module):
         dense, proposals = self.propose(images)
         image_size = tuple(images.shape[-2:])
         return dense.semantic_logits, self.roi_heads(dense.pyramid, proposals, dense.semantic_feature, image_size)
+
+    def detect_mirrored(
+        self, images: torch.Tensor, mirrored: torch.Tensor
+    ) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
+        """detect() of the images and of their mirrored scans (flip_test.mirror_range_image, prepared as the
+        images are), run as one batch and merged into the images' coordinates (lptpipe.model.flip_test)."""
+        if mirrored.shape != images.shape:
+            raise ValueError(f"mirrored images {tuple(mirrored.shape)} for images {tuple(images.shape)}")
+        logits, detections = self.detect(torch.cat((images, mirrored)))
+        batch = images.shape[0]
+        return merge_mirrored(
+            logits[:batch], detections[:batch], logits[batch:], detections[batch:],
+            self.roi_heads.nms_thresh, self.roi_heads.detections_per_image,
+        )
 
     def _losses(self, dense, image_size: tuple[int, int], targets: Sequence[TrainingTarget] | None):
         batch = dense.semantic_logits.shape[0]
