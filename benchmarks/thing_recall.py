@@ -6,7 +6,10 @@ detections and fusion are read apart (EfficientLPT.detect / fuse); lptpipe.model
 column counts.
 
     python benchmarks/thing_recall.py --data D [--version v1.0-mini] [--split mini_val] [--checkpoint C]
-        [--every 4] [--min-pixels 8] [--range-gate 0.5 [--fill-width 1.5]] [--json out.json]
+        [--every 4] [--min-pixels 8] [--range-gate 0.5 [--fill-width 1.5]] [--flip-test] [--json out.json]
+
+With --flip-test the detections and semantic logits are those of the mirror test (infer.flip_test); the
+proposals counted are the image's own.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.inference.model_backend import resolve_checkpoint
 from lptpipe.model.checkpoint import load_checkpoint
+from lptpipe.model.flip_test import mirror_range_image
 from lptpipe.model.preprocess import prepare_image, resize_panoptic
 from lptpipe.model.range_gate import input_ranges
 from lptpipe.model.sample import triplet_sample
@@ -42,6 +46,7 @@ def main() -> None:
     parser.add_argument("--range-gate", type=float, default=0.0,
                         help="the fusion's range gate in metres, as infer.range_gate (0: off)")
     parser.add_argument("--fill-width", type=float, default=1.5, help="as infer.range_gate_fill_width")
+    parser.add_argument("--flip-test", action="store_true", help="the mirror test, as infer.flip_test")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
@@ -63,16 +68,22 @@ def main() -> None:
             batch = prepare_image(image, model.normalisation, model.input_size)[None]
             with torch.no_grad():
                 dense, proposals = model.propose(batch)
-                detection = model.roi_heads(dense.pyramid, proposals, dense.semantic_feature, model.input_size)[0]
+                if args.flip_test:
+                    mirrored = prepare_image(mirror_range_image(image), model.normalisation, model.input_size)[None]
+                    semantic_logits, (detection,) = model.detect_mirrored(batch, mirrored)
+                else:
+                    semantic_logits = dense.semantic_logits
+                    detection = model.roi_heads(dense.pyramid, proposals, dense.semantic_feature, model.input_size)[0]
                 ranges = input_ranges(image, model.input_size) if args.range_gate > 0 else None
-                fused = model.fuse(dense.semantic_logits[0], detection, ranges)
+                fused = model.fuse(semantic_logits[0], detection, ranges)
             recall.add(semantic, instance, proposals[0], detection, fused, ranges)
             triplets += 1
     result = recall.compute()
     names = load_taxonomy().challenge_names
     print(f"{checkpoint.name} on {args.version} {args.split}: {triplets} triplets, input "
           f"{model.input_size[0]} x {model.input_size[1]}, instances of >= {args.min_pixels} px"
-          + (f", range gate {args.range_gate} m (fill below {args.fill_width} m)" if args.range_gate > 0 else ""))
+          + (f", range gate {args.range_gate} m (fill below {args.fill_width} m)" if args.range_gate > 0 else "")
+          + (", mirror test" if args.flip_test else ""))
     print(f"{'class':<22}" + "".join(f"{c:>11}" for c in COUNTS) + f"{'mask_iou':>10}")
     total = dict.fromkeys(COUNTS, 0)
     for cls, row in result.items():
