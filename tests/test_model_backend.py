@@ -282,3 +282,5 @@ def test_fusion_constants_can_be_replaced_for_a_run(samples, checkpoint: Path) -
     # A random network's overlapping masks: the overlap filter drops most of them, 1.0 drops none that wins a pixel;
     # no score reaches 1.0.
     assert counts["loose"] > counts["default"] > 0 and counts["strict"] == 0, counts
+    with pytest.raises(ValueError, match="unknown fusion setting 'overlap'; known: score_thresh, overlap_thresh"):
+        ModelBackend.from_checkpoint(str(checkpoint), fusion={"overlap": 1.0})

@@ -29,6 +29,10 @@ from lptpipe.model.flip_test import mirror_range_image
 from lptpipe.model.preprocess import panoptic_to_native, prepare_image
 from lptpipe.model.range_gate import input_ranges
 
+# The PanopticFusion constants a run may replace: they hold no weights, so no retraining is needed.
+FUSION_SETTINGS = ("score_thresh", "overlap_thresh", "mask_thresh", "min_stuff_area")
+RANGE_GATE_SETTINGS = ("range_gate", "range_gate_fill_width")
+
 DEFAULT_CHECKPOINT = Path(lptpipe.__file__).resolve().parent / "assets" / "efficientlpt-lite.safetensors"
 
 
@@ -123,9 +127,11 @@ class ModelBackend:
         target = check_device(device, autocast)  # before loading, so a bad setting fails fast
         model = load_checkpoint(checkpoint, device=target)
         for name, value in (fusion or {}).items():
+            if name not in FUSION_SETTINGS:
+                raise ValueError(f"unknown fusion setting {name!r}; known: {', '.join(FUSION_SETTINGS)}")
             setattr(model.fusion, name, float(value))
         for name, value in (range_gate or {}).items():
-            if name not in ("range_gate", "range_gate_fill_width"):
+            if name not in RANGE_GATE_SETTINGS:
                 raise ValueError(f"unknown range gate setting {name!r}")
             setattr(model.fusion, name, float(value))
         return cls(model, checkpoint, target, autocast, flip_test)
