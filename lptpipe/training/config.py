@@ -75,10 +75,15 @@ class TrainingConfig:
         return d
 
     @classmethod
+    def later_defaults(cls) -> dict[str, Any]:
+        """The fields added after the first runs, with their defaults: what a record without them means."""
+        return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+
+    @classmethod
     def from_dict(cls, d: Mapping[str, Any], source: str = "training config") -> TrainingConfig:
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(names))
-        missing = [f.name for f in dataclasses.fields(cls) if f.name not in d and f.default is dataclasses.MISSING]
+        missing = [n for n in names if n not in d and n not in cls.later_defaults()]
         if unknown:
             raise ConfigError(f"{source}: unknown training parameter(s) {', '.join(unknown)}")
         if missing:

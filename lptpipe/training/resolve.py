@@ -21,7 +21,7 @@ from lptpipe.errors import ConfigError
 from lptpipe.geometry.accumulate import check_num_scans
 from lptpipe.manifests import load_manifest
 from lptpipe.pipeline.params import apply_overrides
-from lptpipe.training.config import AUGMENTATION_FIELDS, TrainingConfig, load_training_config
+from lptpipe.training.config import TrainingConfig, load_training_config
 from lptpipe.training.loop import TrainingSetup, resolve_device
 from lptpipe.training.run_dir import check_fresh_out, check_same_run, read_run
 
@@ -191,11 +191,12 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
 
 
 def _training_identity(training: dict[str, Any]) -> dict[str, Any]:
-    # An augmentation that is off is left out, so runs from before the option keep their identity.
+    # A field added later is left out at its default, so runs from before it keep their identity.
+    later = TrainingConfig.later_defaults()
     return {
         k: v
         for k, v in training.items()
-        if k not in NOT_IDENTITY + SCHEDULE_LENGTH and not (k in AUGMENTATION_FIELDS and v is False)
+        if k not in NOT_IDENTITY + SCHEDULE_LENGTH and not (k in later and v == later[k])
     }
 
 
