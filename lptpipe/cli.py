@@ -36,6 +36,7 @@ def _register(name: str, command: object) -> None:
 
 
 # Commands, one module each (lptpipe/commands/<name>.py), registered in the order --help lists them.
+from lptpipe.commands import average as _average  # noqa: E402
 from lptpipe.commands import demo as _demo  # noqa: E402
 from lptpipe.commands import eval as _eval  # noqa: E402
 from lptpipe.commands import resume as _resume  # noqa: E402
@@ -55,6 +56,7 @@ _register("validate-submission", _validate_submission.validate_submission)
 _register("eval", _eval.eval_command)
 _register("synth", _synth.synth)
 _register("train", _train.train)
+_register("average", _average.average)
 
 
 def main() -> None:
