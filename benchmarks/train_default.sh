@@ -99,39 +99,12 @@ time lptpipe train --data "$WORK/trainval" --version v1.0-trainval --split train
 MODEL="$RUN/model.safetensors"
 
 # 2b. The further cycles, each from the model before it (each resumed likewise if interrupted).
-cycle=1
-for spec in $CYCLES; do
-  cycle=$((cycle + 1))
-  cycle_iters=${spec%%:*}
-  cycle_steps=${spec#*:}
-  cycle_sets=()
-  if [ "${cycle_steps#*:}" != "$cycle_steps" ]; then
-    add_sets cycle_sets "${cycle_steps#*:}"
-    cycle_steps=${cycle_steps%%:*}
-  fi
-  if [ -z "$cycle_iters" ] || [ "$cycle_steps" = "$spec" ] || [ -z "$cycle_steps" ]; then
-    echo "CYCLES: '$spec' is not ITERATIONS:LR_STEPS[:KEY=VALUE+...] (e.g. 1800:1150,1580)" >&2
-    exit 2
-  fi
-  NEXT="$(dirname "$MODEL")-cycle$cycle-$cycle_iters"
-  start=(--init-from "$MODEL")
-  if [ -f "$NEXT/checkpoints/latest.json" ]; then start=(--resume); fi
-  time lptpipe train --data "$WORK/trainval" --version v1.0-trainval --split train --config efficientlpt-lite \
-    --out "$NEXT" --threads "$THREADS" --workers "$WORKERS" --device "$DEVICE" ${BATCH:+--batch-size "$BATCH"} \
-    --iters "$cycle_iters" --set "training.lr_steps=[$cycle_steps]" "${cycle_sets[@]}" --seed $((cycle - 1)) \
-    "${start[@]}"
-  MODEL="$NEXT/model.safetensors"
-  SUFFIX="$SUFFIX-cycle$cycle-$cycle_iters"
-done
-
-# 2c. The siblings, the mean of their weights and the last cycle's, then the cycles after it (each run resumed
-# likewise if interrupted; an average already written is kept).
 # seeded_cycle FROM OUT SPEC: train OUT from the model FROM by SPEC (ITERATIONS:LR_STEPS:SEED[:KEY=VALUE+...]).
 seeded_cycle() {
   local from=$1 out=$2 spec=$3 s_iters s_steps s_seed s_sets
   IFS=: read -r s_iters s_steps s_seed s_sets <<< "$spec"
   if [ -z "$s_iters" ] || [ -z "$s_steps" ] || [ -z "$s_seed" ]; then
-    echo "SOUP / AFTER: '$spec' is not ITERATIONS:LR_STEPS:SEED[:KEY=VALUE+...] (e.g. 1000:640,880:11)" >&2
+    echo "CYCLES / SOUP / AFTER: '$spec' is not ITERATIONS:LR_STEPS:SEED[:KEY=VALUE+...] (e.g. 1000:640,880:11)" >&2
     exit 2
   fi
   local set_args=() start=(--init-from "$from")
@@ -141,6 +114,28 @@ seeded_cycle() {
     --out "$out" --threads "$THREADS" --workers "$WORKERS" --device "$DEVICE" ${BATCH:+--batch-size "$BATCH"} \
     --iters "$s_iters" --set "training.lr_steps=[$s_steps]" "${set_args[@]}" --seed "$s_seed" "${start[@]}"
 }
+cycle=1
+for spec in $CYCLES; do
+  cycle=$((cycle + 1))
+  cycle_iters=${spec%%:*}
+  cycle_steps=${spec#*:}
+  cycle_sets=
+  if [ "${cycle_steps#*:}" != "$cycle_steps" ]; then
+    cycle_sets=${cycle_steps#*:}
+    cycle_steps=${cycle_steps%%:*}
+  fi
+  if [ -z "$cycle_iters" ] || [ "$cycle_steps" = "$spec" ] || [ -z "$cycle_steps" ]; then
+    echo "CYCLES: '$spec' is not ITERATIONS:LR_STEPS[:KEY=VALUE+...] (e.g. 1800:1150,1580)" >&2
+    exit 2
+  fi
+  NEXT="$(dirname "$MODEL")-cycle$cycle-$cycle_iters"
+  seeded_cycle "$MODEL" "$NEXT" "$cycle_iters:$cycle_steps:$((cycle - 1))${cycle_sets:+:$cycle_sets}"
+  MODEL="$NEXT/model.safetensors"
+  SUFFIX="$SUFFIX-cycle$cycle-$cycle_iters"
+done
+
+# 2c. The siblings, the mean of their weights and the last cycle's, then the cycles after it (each run resumed
+# likewise if interrupted; an average already written is kept).
 if [ -n "$SOUP" ]; then
   members=("$MODEL")
   sibling=0
