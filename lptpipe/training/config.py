@@ -83,7 +83,8 @@ class TrainingConfig:
     def from_dict(cls, d: Mapping[str, Any], source: str = "training config") -> TrainingConfig:
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(names))
-        missing = [n for n in names if n not in d and n not in cls.later_defaults()]
+        later = cls.later_defaults()
+        missing = [n for n in names if n not in d and n not in later]
         if unknown:
             raise ConfigError(f"{source}: unknown training parameter(s) {', '.join(unknown)}")
         if missing:
