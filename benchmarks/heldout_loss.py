@@ -69,8 +69,8 @@ def main() -> None:
         for start in range(0, count, args.batch_size)
     ]
     print(f"{args.data} {args.split}: {count} of {len(keys)} triplets (seed {args.seed}), batch {args.batch_size}")
-    for path in args.checkpoints:
-        model = load_checkpoint(path)
+    for index, path in enumerate(args.checkpoints):
+        model = first if index == 0 else load_checkpoint(path)
         if model.normalisation != first.normalisation or model.config.input_size != first.config.input_size:
             raise SystemExit(f"{path}: another input normalisation or size than {args.checkpoints[0]}'s; the "
                              "triplets are prepared for that one")

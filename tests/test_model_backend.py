@@ -152,6 +152,21 @@ def test_infer_gives_valid_native_panoptic_images_deterministically(samples, che
     assert total > 0  # a random network at score threshold 0 claims instances: the checks above had work to do
 
 
+def test_a_prediction_does_not_depend_on_what_shares_its_batch(samples, checkpoint: Path) -> None:
+    """infer.batch_size is throughput only: the range-guided convs normalise their offsets per image in
+    evaluation mode (lptpipe.model.range_guided_conv), the rest of the network is per image anyway."""
+    model = load_checkpoint(checkpoint).eval()
+    images = torch.stack([prepare_image(samples[i][0], model.normalisation, model.input_size) for i in (1, 4)])
+    with torch.no_grad():
+        logits, detections = model.detect(images)
+        for i in range(2):
+            logits_alone, (alone,) = model.detect(images[i : i + 1])
+            torch.testing.assert_close(logits[i : i + 1], logits_alone, atol=1e-4, rtol=1e-4)
+            assert alone["boxes"].shape[0] > 0
+            for key in ("boxes", "scores", "labels", "mask_logits"):
+                torch.testing.assert_close(detections[i][key], alone[key], atol=1e-3, rtol=1e-4)
+
+
 # Through the pipeline -------------------------------------------------------------------------------------------------
 
 

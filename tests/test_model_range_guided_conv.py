@@ -70,6 +70,29 @@ def test_min_max_normalisation_over_the_batch() -> None:
         normalise_offsets(torch.zeros(1, 3, 2, 2), 3.0)
 
 
+def test_min_max_normalisation_per_image() -> None:
+    offsets = torch.tensor([[[[1.0, 3.0]], [[5.0, 5.0]]], [[[2.0, 5.0]], [[4.0, 6.0]]]])  # (2, 2, 1, 2)
+    normalised = normalise_offsets(offsets, 24.0, per_image=True)
+    # Each image's channel spans 0..24 on its own; image 0's constant channel 1 maps to 0, image 1's does not.
+    torch.testing.assert_close(normalised[:, 0], torch.tensor([[[0.0, 24.0]], [[0.0, 24.0]]]))
+    torch.testing.assert_close(normalised[:, 1], torch.tensor([[[0.0, 0.0]], [[0.0, 24.0]]]))
+
+
+def test_module_normalises_over_the_batch_in_training_and_per_image_in_evaluation() -> None:
+    x = seeded(2, 3, 6, 8, seed=3)
+    offsets = seeded(2, 2, 6, 8, seed=4)
+    offsets[1] = offsets[1] * 5.0 + 2.0  # image 1's offsets span far more than image 0's
+    module = RangeGuidedDepthwiseConv(3, max_dilation=3.0)
+    with torch.no_grad():
+        trained = module.train()(x, offsets)
+        tested = module.eval()(x, offsets)
+        tested_alone = module(x[:1], offsets[:1])
+    torch.testing.assert_close(trained, range_guided_depthwise_conv(x, module.weight, normalise_offsets(offsets, 3.0)))
+    torch.testing.assert_close(tested[:1], tested_alone)
+    # In training image 0 shares image 1's range, so its dilations (and output) differ from its own.
+    assert (trained[:1] - tested_alone).abs().max() > 1e-3
+
+
 def test_module_normalises_offsets_and_passes_gradients_to_them() -> None:
     x = seeded(1, 2, 6, 8, seed=7)
     module = RangeGuidedDepthwiseConv(2, max_dilation=3.0)

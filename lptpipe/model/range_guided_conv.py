@@ -3,8 +3,11 @@ per-axis dilation predicted from the Range Encoder Network.
 
 Tap (dy, dx) in {-1, 0, 1}^2 of pixel (row, col) reads the input at (row + dy * (1 + d_y), col + dx * (1 + d_x)),
 with bilinear interpolation and zeros outside the image. d_x and d_y are the two channels of an offset map,
-min-max normalised over the whole batch to [0, max_dilation]. The released code does the sampling with
-flattened-index arithmetic whose row indexing is skewed; this is the intended behaviour, built on grid_sample.
+min-max normalised to [0, max_dilation]: over the whole batch in training, as the released code does, and over
+each image in evaluation mode, where the released code tests one image at a time; so a prediction does not
+depend on what else shares its batch (infer.batch_size, the mirror test's second view). The released code does
+the sampling with flattened-index arithmetic whose row indexing is skewed; this is the intended behaviour,
+built on grid_sample.
 """
 
 from __future__ import annotations
@@ -16,15 +19,18 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def normalise_offsets(offsets: torch.Tensor, max_dilation: float) -> torch.Tensor:
-    """(B, 2, H, W) raw offsets -> per-channel min-max over the whole batch, scaled to [0, max_dilation].
+def normalise_offsets(offsets: torch.Tensor, max_dilation: float, per_image: bool = False) -> torch.Tensor:
+    """(B, 2, H, W) raw offsets -> per-channel min-max over the whole batch (per_image: over each image),
+    scaled to [0, max_dilation].
 
-    A channel that is constant over the batch maps to 0 (plain 3x3 taps) instead of dividing by zero.
+    A channel that is constant over what it is normalised over maps to 0 (plain 3x3 taps) instead of dividing
+    by zero.
     """
     if offsets.dim() != 4 or offsets.shape[1] != 2:
         raise ValueError(f"offsets must be (B, 2, H, W), got {tuple(offsets.shape)}")
-    low = offsets.amin(dim=(0, 2, 3), keepdim=True)
-    span = offsets.amax(dim=(0, 2, 3), keepdim=True) - low
+    dims = (2, 3) if per_image else (0, 2, 3)
+    low = offsets.amin(dim=dims, keepdim=True)
+    span = offsets.amax(dim=dims, keepdim=True) - low
     safe_span = torch.where(span > 0, span, torch.ones_like(span))
     return (offsets - low) / safe_span * max_dilation
 
@@ -64,7 +70,8 @@ def range_guided_depthwise_conv(x: torch.Tensor, weight: torch.Tensor, dilation:
 
 
 class RangeGuidedDepthwiseConv(nn.Module):
-    """Learnable (C, 1, 3, 3) kernel, no bias; forward(x, offsets) with raw (B, 2, H, W) offsets at x's size."""
+    """Learnable (C, 1, 3, 3) kernel, no bias; forward(x, offsets) with raw (B, 2, H, W) offsets at x's size,
+    normalised over the batch in training and over each image in evaluation mode."""
 
     def __init__(self, channels: int, max_dilation: float) -> None:
         super().__init__()
@@ -74,7 +81,8 @@ class RangeGuidedDepthwiseConv(nn.Module):
         nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
 
     def forward(self, x: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-        return range_guided_depthwise_conv(x, self.weight, normalise_offsets(offsets, self.max_dilation))
+        dilation = normalise_offsets(offsets, self.max_dilation, per_image=not self.training)
+        return range_guided_depthwise_conv(x, self.weight, dilation)
 
     def extra_repr(self) -> str:
         return f"{self.channels}, max_dilation={self.max_dilation}"
