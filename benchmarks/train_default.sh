@@ -38,7 +38,8 @@
 #                                       wants none)
 #   SOUP ["base 1000:640,880:11:model.rpn.pos_iou_thresh=0.5
 #         1000:640,880:11:model.rpn.pos_iou_thresh=0.5+training.augment_yaw=true+training.augment_mirror=true
-#         / 1000:640,880:12:model.rpn.pos_iou_thresh=0.5"]
+#         / base 1000:640,880:12:model.rpn.pos_iou_thresh=0.5 1000:640,880:13:model.rpn.pos_iou_thresh=0.5
+#         1000:640,880:14:model.rpn.pos_iou_thresh=0.5"]
 #                                       after the cycles, rounds of sibling cycles separated by "/": each sibling
 #                                       ITERATIONS:LR_STEPS:SEED[:KEY=VALUE+...] is a cycle from the model before
 #                                       its round, and the round's model is the mean of its siblings' weights
@@ -64,7 +65,7 @@ LR_STEPS=${LR_STEPS:-}
 SETS=${SETS:-}
 DEVICE=${DEVICE:-cpu}
 CYCLES=${CYCLES-1800:1150,1580 1800:1150,1580 1200:770,1055 800:512,704 1400:896,1232 1500:960,1320:model.rpn.pos_iou_thresh=0.5 1000:640,880:model.rpn.pos_iou_thresh=0.5 1000:640,880:model.rpn.pos_iou_thresh=0.5 1000:640,880:model.rpn.pos_iou_thresh=0.5 1000:640,880:model.rpn.pos_iou_thresh=0.5}
-SOUP=${SOUP-base 1000:640,880:11:model.rpn.pos_iou_thresh=0.5 1000:640,880:11:model.rpn.pos_iou_thresh=0.5+training.augment_yaw=true+training.augment_mirror=true / 1000:640,880:12:model.rpn.pos_iou_thresh=0.5}
+SOUP=${SOUP-base 1000:640,880:11:model.rpn.pos_iou_thresh=0.5 1000:640,880:11:model.rpn.pos_iou_thresh=0.5+training.augment_yaw=true+training.augment_mirror=true / base 1000:640,880:12:model.rpn.pos_iou_thresh=0.5 1000:640,880:13:model.rpn.pos_iou_thresh=0.5 1000:640,880:14:model.rpn.pos_iou_thresh=0.5}
 INSTALL=${INSTALL:-1}
 PYTHON=${PYTHON:-python}
 lptpipe() { "$PYTHON" -m lptpipe.cli "$@"; }
