@@ -211,4 +211,6 @@ def run(ctx: StageContext) -> None:
                 out.write(panoptic_columns(panoptic))
 
 
-STAGE = Stage("infer", "1", run, upstream=("accumulate", "project"), params="infer", inputs=inputs, check=check_params)
+# Version 2: the range-guided convs normalise their offsets per image in evaluation mode; with batch_size > 1
+# or flip_test, version 1 gave other labels.
+STAGE = Stage("infer", "2", run, upstream=("accumulate", "project"), params="infer", inputs=inputs, check=check_params)
