@@ -26,7 +26,7 @@ from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.inference.model_backend import resolve_checkpoint
 from lptpipe.model.checkpoint import load_checkpoint
-from lptpipe.model.flip_test import merge_mirrored, mirror_range_image
+from lptpipe.model.flip_test import mirror_range_image
 from lptpipe.model.preprocess import prepare_image, resize_panoptic
 from lptpipe.model.range_gate import input_ranges
 from lptpipe.model.sample import triplet_sample
@@ -73,10 +73,8 @@ def main() -> None:
                 if args.flip_test:
                     # The image's own pass is the one above (its proposals are counted); only the mirror's is new.
                     mirrored = prepare_image(mirror_range_image(image), model.normalisation, model.input_size)[None]
-                    mirrored_logits, mirrored_detections = model.detect(mirrored)
-                    semantic_logits, (detection,) = merge_mirrored(
-                        semantic_logits, [detection], mirrored_logits, mirrored_detections,
-                        model.roi_heads.nms_thresh, model.roi_heads.detections_per_image,
+                    semantic_logits, (detection,) = model.merge_mirror_views(
+                        semantic_logits, [detection], *model.detect(mirrored)
                     )
                 ranges = input_ranges(image, model.input_size) if args.range_gate > 0 else None
                 fused = model.fuse(semantic_logits[0], detection, ranges)

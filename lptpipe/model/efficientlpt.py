@@ -150,8 +150,19 @@ class EfficientLPT(nn.Module):
             raise ValueError(f"mirrored images {tuple(mirrored.shape)} for images {tuple(images.shape)}")
         logits, detections = self.detect(torch.cat((images, mirrored)))
         batch = images.shape[0]
+        return self.merge_mirror_views(logits[:batch], detections[:batch], logits[batch:], detections[batch:])
+
+    def merge_mirror_views(
+        self,
+        semantic_logits: torch.Tensor,
+        detections: list[dict[str, torch.Tensor]],
+        mirrored_logits: torch.Tensor,
+        mirrored_detections: list[dict[str, torch.Tensor]],
+    ) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
+        """detect() outputs of images and of their mirrored scans merged into the images' coordinates, with the
+        cascade's own NMS threshold and detection limit (flip_test.merge_mirrored)."""
         return merge_mirrored(
-            logits[:batch], detections[:batch], logits[batch:], detections[batch:],
+            semantic_logits, detections, mirrored_logits, mirrored_detections,
             self.roi_heads.nms_thresh, self.roi_heads.detections_per_image,
         )
 
