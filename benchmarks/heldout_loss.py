@@ -27,6 +27,20 @@ from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.training.data import TripletDataset, collate, split_samples
 
 
+def sampled_triplets(data: Path, version: str, split: str, count: int, seed: int, model) -> tuple[TripletDataset, int]:
+    """A seeded sample of at most `count` triplets of a split, built as training builds them (the [project] and
+    [accumulate] stage defaults), prepared for model's input size and normalisation, not augmented; and how many
+    triplets the split holds."""
+    defaults = load_stage_defaults()
+    projection = ProjectionParams.from_mapping(defaults["project"])
+    reader = NuScenesReader(data, version)
+    keys = split_samples(reader, split)
+    chosen = np.random.default_rng(seed).choice(len(keys), min(count, len(keys)), replace=False)
+    dataset = TripletDataset(reader, [keys[i] for i in chosen], projection, int(defaults["accumulate"]["num_scans"]),
+                             model.config.input_size, model.normalisation)
+    return dataset, len(keys)
+
+
 def heldout_losses(model: torch.nn.Module, batches: list, seed: int) -> dict[str, float]:
     """Mean of each loss term over the batches, BatchNorm in eval mode, RoI sampling seeded."""
     model.train()
@@ -55,20 +69,14 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    defaults = load_stage_defaults()
-    projection = ProjectionParams.from_mapping(defaults["project"])
-    reader = NuScenesReader(args.data, args.version)
-    keys = split_samples(reader, args.split)
-    count = min(args.triplets, len(keys))
-    chosen = np.random.default_rng(args.seed).choice(len(keys), count, replace=False)
     first = load_checkpoint(args.checkpoints[0])
-    dataset = TripletDataset(reader, [keys[i] for i in chosen], projection, int(defaults["accumulate"]["num_scans"]),
-                             first.config.input_size, first.normalisation)
+    dataset, total = sampled_triplets(args.data, args.version, args.split, args.triplets, args.seed, first)
+    count = len(dataset)
     batches = [
         collate([dataset[i] for i in range(start, min(count, start + args.batch_size))])
         for start in range(0, count, args.batch_size)
     ]
-    print(f"{args.data} {args.split}: {count} of {len(keys)} triplets (seed {args.seed}), batch {args.batch_size}")
+    print(f"{args.data} {args.split}: {count} of {total} triplets (seed {args.seed}), batch {args.batch_size}")
     for index, path in enumerate(args.checkpoints):
         model = first if index == 0 else load_checkpoint(path)
         if model.normalisation != first.normalisation or model.config.input_size != first.config.input_size:
