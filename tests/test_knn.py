@@ -3,30 +3,18 @@ void winning, image borders, and identity with the unfold-based torch reference.
 
 from __future__ import annotations
 
-import importlib.util
 import inspect
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_benchmark
 
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.knn import inverse_gaussian_weights, knn_vote
 from lptpipe.geometry.projection import ProjectionParams, project_points
 from lptpipe.manifests import load_manifest
 
-
-def _load_reference():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "reference_geometry.py"
-    spec = importlib.util.spec_from_file_location("reference_geometry", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("reference_geometry", module)
-    spec.loader.exec_module(module)
-    return sys.modules["reference_geometry"]
-
-
-ref = _load_reference()
+ref = load_benchmark("reference_geometry")
 
 # A 3 x 3 scene around the centre pixel. With window 3 and sigma 1 the weights 1 - G are 0.796 (centre),
 # 0.876 (edges) and 0.925 (corners), so for a point at 10 m in the centre pixel:

@@ -3,13 +3,11 @@ properties on random clouds, and identity with the sort-based RangeNet++-style r
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_benchmark
 
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import (
@@ -25,17 +23,7 @@ from lptpipe.geometry.projection import (
 )
 from lptpipe.manifests import load_manifest
 
-
-def _load_reference():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "reference_geometry.py"
-    spec = importlib.util.spec_from_file_location("reference_geometry", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("reference_geometry", module)
-    spec.loader.exec_module(module)
-    return sys.modules["reference_geometry"]
-
-
-ref = _load_reference()
+ref = load_benchmark("reference_geometry")
 
 # 10 degrees per row from +10 down to -30, 60 degrees per column with forward at the left edge of col 3.
 # Test directions stay off the pixel borders, where float32 rounding decides.

@@ -4,14 +4,12 @@ a checkpoint that loads and records what it was made from."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import cli
+from conftest import cli, load_benchmark
 from safetensors.torch import load_file
 
 from lptpipe.errors import ConfigError
@@ -149,22 +147,10 @@ def test_command_writes_a_checkpoint_that_runs(members, tmp_path) -> None:
     assert not (tmp_path / "x.safetensors").exists()
 
 
-def _recompute_batchnorm_script():
-    folder = Path(__file__).resolve().parents[1] / "benchmarks"
-    sys.path.insert(0, str(folder))  # the script imports its sibling heldout_loss
-    try:
-        spec = importlib.util.spec_from_file_location("recompute_batchnorm", folder / "recompute_batchnorm.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(folder))
-    return module
-
-
 def test_recomputed_batchnorm_statistics_are_the_exact_mean_over_the_batches() -> None:
     # What benchmarks/recompute_batchnorm.py measured an average against: each batch's mean and unbiased
     # variance, averaged with equal weight, in place of the exponential running statistics.
-    script = _recompute_batchnorm_script()
+    script = load_benchmark("recompute_batchnorm")
     generator = torch.Generator().manual_seed(3)
     module = torch.nn.Sequential(torch.nn.Conv2d(2, 3, 1), torch.nn.BatchNorm2d(3, momentum=0.1), torch.nn.ReLU(),
                                  torch.nn.Conv2d(3, 2, 1), torch.nn.BatchNorm2d(2, momentum=0.3))
