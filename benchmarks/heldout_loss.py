@@ -15,6 +15,7 @@ samples) is not comparable with these figures.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +40,12 @@ def sampled_triplets(data: Path, version: str, split: str, count: int, seed: int
     dataset = TripletDataset(reader, [keys[i] for i in chosen], projection, int(defaults["accumulate"]["num_scans"]),
                              model.config.input_size, model.normalisation)
     return dataset, len(keys)
+
+
+def sample_batches(dataset: TripletDataset, batch_size: int) -> Iterator[tuple[torch.Tensor, list]]:
+    """(images, targets) of the dataset's samples in order, batch_size at a time (the last batch may be smaller)."""
+    for start in range(0, len(dataset), batch_size):
+        yield collate([dataset[i] for i in range(start, min(len(dataset), start + batch_size))])
 
 
 def heldout_losses(model: torch.nn.Module, batches: list, seed: int) -> dict[str, float]:
@@ -71,12 +78,8 @@ def main() -> None:
 
     first = load_checkpoint(args.checkpoints[0])
     dataset, total = sampled_triplets(args.data, args.version, args.split, args.triplets, args.seed, first)
-    count = len(dataset)
-    batches = [
-        collate([dataset[i] for i in range(start, min(count, start + args.batch_size))])
-        for start in range(0, count, args.batch_size)
-    ]
-    print(f"{args.data} {args.split}: {count} of {total} triplets (seed {args.seed}), batch {args.batch_size}")
+    batches = list(sample_batches(dataset, args.batch_size))
+    print(f"{args.data} {args.split}: {len(dataset)} of {total} triplets (seed {args.seed}), batch {args.batch_size}")
     for index, path in enumerate(args.checkpoints):
         model = first if index == 0 else load_checkpoint(path)
         if model.normalisation != first.normalisation or model.config.input_size != first.config.input_size:

@@ -18,17 +18,21 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import torch
-from heldout_loss import sampled_triplets
+from heldout_loss import sample_batches, sampled_triplets
 from torch import nn
 from torch.nn.modules.batchnorm import _BatchNorm
 
 from lptpipe.model.checkpoint import RESERVED_KEYS, load_checkpoint, read_checkpoint_metadata, save_checkpoint
 
 
+def batchnorm_layers(module: nn.Module) -> list[_BatchNorm]:
+    return [m for m in module.modules() if isinstance(m, _BatchNorm)]
+
+
 def recompute_batchnorm_statistics(module: nn.Module, batches: Iterable[torch.Tensor]) -> int:
     """Replace the running statistics of every BatchNorm in `module` by their mean over the batches it is run on;
     the number of images seen. The module is left in evaluation mode with its layers' momenta as they were."""
-    layers = [m for m in module.modules() if isinstance(m, _BatchNorm)]
+    layers = batchnorm_layers(module)
     if not layers:
         raise ValueError("the module has no BatchNorm layers")
     momenta = [layer.momentum for layer in layers]
@@ -67,19 +71,13 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     model = load_checkpoint(args.checkpoint)
-    dataset, total = sampled_triplets(args.data, args.version, args.split, args.triplets, args.seed, model)
-    count = len(dataset)
-    batches = (
-        torch.stack([dataset[i][0] for i in range(start, min(count, start + args.batch_size))])
-        for start in range(0, count, args.batch_size)
-    )
     # Every BatchNorm of EfficientLPT lies in its dense part (backbone, range encoder, FPN); the heads after it
     # have none, so the dense pass alone sees them all.
-    if sum(isinstance(m, _BatchNorm) for m in model.modules()) != sum(
-        isinstance(m, _BatchNorm) for m in model.dense.modules()
-    ):
+    if len(batchnorm_layers(model)) != len(batchnorm_layers(model.dense)):
         raise SystemExit(f"{args.checkpoint}: BatchNorm layers outside the dense part; this script runs only that")
-    seen = recompute_batchnorm_statistics(model.dense, batches)
+    dataset, total = sampled_triplets(args.data, args.version, args.split, args.triplets, args.seed, model)
+    images = (batch[0] for batch in sample_batches(dataset, args.batch_size))
+    seen = recompute_batchnorm_statistics(model.dense, images)
     metadata = {k: v for k, v in read_checkpoint_metadata(args.checkpoint).items() if k not in RESERVED_KEYS}
     save_checkpoint(args.out, model, metadata=metadata)
     print(f"{args.out}: {args.checkpoint}'s weights, BatchNorm statistics from {seen} of the {total} triplets of "
