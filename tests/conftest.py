@@ -13,11 +13,13 @@
   and rename, or unlink first), never by writing into it, which would change the shared original.
 - `cli(*args)`: (exit code, output) of an lptpipe command; `load_benchmark(name)`: benchmarks/<name>.py as a
   module (the benchmarks are scripts, not a package), executed once per test process.
+- `assert_same_as_devkit(ours, theirs)`: two metric JSON trees equal to the last bit, keys in the same order.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 import shutil
 import sys
@@ -46,6 +48,27 @@ def cli(*args: object) -> tuple[int, str]:
     if result.exception is not None and not isinstance(result.exception, SystemExit):
         raise result.exception
     return result.exit_code, result.output
+
+
+def assert_same_as_devkit(ours: dict, theirs: dict, path: str = "") -> int:
+    """Same keys in the same order, every number a float equal to the devkit's to the last bit (NaN only against
+    NaN); returns how many numbers were compared.
+
+    But PQ_dagger and PTQ_dagger, within 4 ulp: the devkit averages them over a Python set of class names, whose
+    order, so the last bit of the mean, changes with PYTHONHASHSEED from one run of the devkit to the next."""
+    assert list(ours) == list(theirs), f"{path}: keys {list(ours)} != {list(theirs)}"
+    n = 0
+    for k, b in theirs.items():
+        if isinstance(b, dict):
+            n += assert_same_as_devkit(ours[k], b, f"{path}/{k}")
+            continue
+        a = ours[k]
+        assert type(a) is float, f"{path}/{k}: {type(a)}"
+        b = float(b)
+        tol = 4 * math.ulp(b) if k.endswith("_dagger") else 0.0
+        assert math.isnan(a) if math.isnan(b) else abs(a - b) <= tol, f"{path}/{k}: ours {a!r}, devkit {b!r}"
+        n += 1
+    return n
 
 
 def load_benchmark(name: str) -> ModuleType:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import assert_same_as_devkit
 
 from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.errors import DatasetError
@@ -220,20 +221,6 @@ def devkit_scores(nusc, results: Path, out_dir: Path, task: str, min_inst_points
     return json.loads((out_dir / f"{task}-result.json").read_text())
 
 
-def assert_same(ours: dict, theirs: dict, tol: float = 1e-9, path: str = "") -> int:
-    """Same keys in the same order, every number within tol (NaN only against NaN); returns the count."""
-    assert list(ours) == list(theirs), f"{path}: keys {list(ours)} != {list(theirs)}"
-    n = 0
-    for k, b in theirs.items():
-        if isinstance(b, dict):
-            n += assert_same(ours[k], b, tol, f"{path}/{k}")
-            continue
-        a = ours[k]
-        assert math.isnan(a) if math.isnan(b) else abs(a - b) <= tol, f"{path}/{k}: ours {a!r}, devkit {b!r}"
-        n += 1
-    return n
-
-
 def _score_both(nusc, mini_reader, tmp_path: Path, preds: dict, task: str = "tracking", min_points: int = 15):
     results = write_submission(tmp_path / "results", preds, task)
     theirs = devkit_scores(nusc, results, tmp_path / "devkit", task, min_points)
@@ -246,7 +233,7 @@ def _score_both(nusc, mini_reader, tmp_path: Path, preds: dict, task: str = "tra
 def test_tracking_result_equals_devkit(name: str, scenes, nusc, mini_reader, tmp_path: Path) -> None:
     preds = PREDICTION_SETS[name](scenes, np.random.default_rng(sorted(PREDICTION_SETS).index(name)))
     ours, theirs = _score_both(nusc, mini_reader, tmp_path, preds)
-    assert assert_same(ours, theirs) == 5 + 17 * 4 + 12 + 17 * 3
+    assert assert_same_as_devkit(ours, theirs) == 5 + 17 * 4 + 12 + 17 * 3
 
 
 def test_perfect_prediction_scores_one_where_defined(scenes, nusc, mini_reader, tmp_path: Path) -> None:
@@ -262,7 +249,7 @@ def test_segmentation_task_equals_devkit(scenes, nusc, mini_reader, tmp_path: Pa
     preds = split_and_merge(scenes, np.random.default_rng(3))
     ours, theirs = _score_both(nusc, mini_reader, tmp_path, preds, task="segmentation")
     assert list(ours) == ["segmentation"]
-    assert_same(ours, theirs)
+    assert_same_as_devkit(ours, theirs)
 
 
 def test_min_inst_points_around_ground_truth_sizes(scenes, nusc, mini_reader, tmp_path: Path) -> None:
@@ -276,7 +263,7 @@ def test_min_inst_points_around_ground_truth_sizes(scenes, nusc, mini_reader, tm
     preds = small_pieces(scenes, np.random.default_rng(9))
     for k, min_points in enumerate((size - 1, size, size + 1)):
         ours, theirs = _score_both(nusc, mini_reader, tmp_path / str(k), preds, min_points=min_points)
-        assert_same(ours, theirs)
+        assert_same_as_devkit(ours, theirs)
 
 
 def test_a_split_the_dataset_does_not_fully_hold_is_refused(mini_reader) -> None:

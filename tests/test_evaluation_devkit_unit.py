@@ -10,6 +10,7 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import assert_same_as_devkit
 
 from lptpipe.errors import ConfigError
 from lptpipe.evaluation.evaluate import PanopticEvaluator
@@ -183,24 +184,6 @@ def ours_result(scenes: list[tuple[str, list]], task: str, min_points: int) -> d
     return ours_evaluator(scenes, task, min_points).result()
 
 
-def assert_same(ours: dict, theirs: dict, tol: float = 1e-9, path: str = "") -> int:
-    """Same keys in the same order, every number within tol (NaN only against NaN); returns the count."""
-    assert list(ours) == list(theirs), f"{path}: keys {list(ours)} != {list(theirs)}"
-    n = 0
-    for k in theirs:
-        if isinstance(theirs[k], dict):
-            n += assert_same(ours[k], theirs[k], tol, f"{path}/{k}")
-            continue
-        a, b = float(ours[k]), float(theirs[k])
-        assert type(ours[k]) is float, f"{path}/{k}: {type(ours[k])}"
-        if math.isnan(b):
-            assert math.isnan(a), f"{path}/{k}: ours {a}, devkit NaN"
-        else:
-            assert abs(a - b) <= tol, f"{path}/{k}: ours {a!r}, devkit {b!r}"
-        n += 1
-    return n
-
-
 def _scenes(seed: int, n_scenes: int, n_frames: int, min_points: int = 15) -> list[tuple[str, list]]:
     rng = np.random.default_rng(seed)
     return [(f"scene-{seed:02d}{i:02d}", make_scene(rng, n_frames, min_points)) for i in range(n_scenes)]
@@ -214,7 +197,7 @@ def test_tracking_metrics_equal_devkit_on_seeded_scenes(seed: int) -> None:
     scenes = _scenes(seed, n_scenes=4, n_frames=8)
     theirs = devkit_result(scenes, "tracking", 15)
     ours = ours_result(scenes, "tracking", 15)
-    assert assert_same(ours, theirs) == 5 + 17 * 4 + 12 + 17 * 3
+    assert assert_same_as_devkit(ours, theirs) == 5 + 17 * 4 + 12 + 17 * 3
     # The data exercise what they are meant to: switches, tracks, and float32 IoU differences.
     trk = ours["tracking"]["all"]
     assert 0 < trk["PTQ"] < 1 and trk["sPTQ"] >= trk["PTQ"] and 0 < trk["TQ"] < 1 and 0 < trk["LSTQ"] < 1
@@ -223,14 +206,14 @@ def test_tracking_metrics_equal_devkit_on_seeded_scenes(seed: int) -> None:
 @pytest.mark.parametrize("min_points", [0, 14, 15, 16, 30])
 def test_min_points_thresholds_equal_devkit(min_points: int) -> None:
     scenes = _scenes(10 + min_points, n_scenes=2, n_frames=6, min_points=max(min_points, 3))
-    assert_same(ours_result(scenes, "tracking", min_points), devkit_result(scenes, "tracking", min_points))
+    assert_same_as_devkit(ours_result(scenes, "tracking", min_points), devkit_result(scenes, "tracking", min_points))
 
 
 def test_segmentation_task_equal_devkit_and_has_no_tracking() -> None:
     scenes = _scenes(7, n_scenes=3, n_frames=4)
     ours = ours_result(scenes, "segmentation", 15)
     assert list(ours) == ["segmentation"]
-    assert_same(ours, devkit_result(scenes, "segmentation", 15))
+    assert_same_as_devkit(ours, devkit_result(scenes, "segmentation", 15))
 
 
 def test_same_ids_in_other_scenes_are_unrelated() -> None:
@@ -240,7 +223,7 @@ def test_same_ids_in_other_scenes_are_unrelated() -> None:
     b = make_scene(rng, 5)
     scenes = [("scene-a", a), ("scene-b", b)]
     ours = ours_result(scenes, "tracking", 15)
-    assert_same(ours, devkit_result(scenes, "tracking", 15))
+    assert_same_as_devkit(ours, devkit_result(scenes, "tracking", 15))
     merged = ours_result([("scene-a", a + b)], "tracking", 15)
     assert merged["tracking"]["all"]["TQ"] != ours["tracking"]["all"]["TQ"]
 
@@ -254,7 +237,7 @@ def test_edge_frames_equal_devkit() -> None:
     frames[2] = (frames[2][0], np.full_like(frames[2][1], 29000))                # all ground truth ignored
     frames[3] = (np.full_like(frames[3][0], 4007), frames[3][1])                  # one giant car everywhere
     scenes = [("scene-e", frames), ("scene-f", [(np.zeros_like(pred0), gt0)])]
-    assert_same(ours_result(scenes, "tracking", 15), devkit_result(scenes, "tracking", 15))
+    assert_same_as_devkit(ours_result(scenes, "tracking", 15), devkit_result(scenes, "tracking", 15))
 
 
 def test_no_thing_ground_truth_gives_nan_where_devkit_fails() -> None:

@@ -59,6 +59,7 @@ class _Tracks:
     matched: np.ndarray    # M, of those matched
     score: np.ndarray      # sqrt(AQ * IS)
     score_perfect_association: np.ndarray
+    devkit_order: np.ndarray  # the order in which the devkit adds the tracks' scores
 
 
 def _summary(tracks: _Tracks, of: np.ndarray) -> ClassTrackingQuality:
@@ -86,6 +87,7 @@ class TrackingQuality:
         self._track_class: list[np.ndarray] = []   # its challenge class
         self._match: list[np.ndarray] = []         # matched pred label, or VOID
         self._pred_key: list[np.ndarray] = []      # scene * 2**15 + pred label, one per frame where it is big
+        self._frame: list[np.ndarray] = []         # the position of the frame among those added, per (track, frame)
         self._table: _Tracks | None = None          # the track table of the frames added so far, once built
 
     def add(self, scene: str, frame: FrameSegments) -> None:
@@ -99,6 +101,7 @@ class TrackingQuality:
         self._track_class.append(frame.gt_class[big_gt])
         self._match.append(match[big_gt])
         self._pred_key.append(s * _KEY + frame.pred_label[frame.pred_area > self.min_points])
+        self._frame.append(np.full(int(big_gt.sum()), len(self._frame), dtype=np.int64))
         self._table = None
 
     def compute(self) -> float:
@@ -106,7 +109,8 @@ class TrackingQuality:
         tracks = self._tracks()
         if tracks is None:
             return float("nan")
-        return float(np.mean(tracks.score))
+        # The devkit adds the scores one by one in its order (np.mean's pairwise sum differs in the last bits).
+        return float(np.cumsum(tracks.score[tracks.devkit_order])[-1] / tracks.score.shape[0])
 
     def breakdown(self) -> tuple[ClassTrackingQuality | None, dict[int, ClassTrackingQuality]]:
         """All tracks together (None without any; its TQ is compute()'s), and challenge thing class -> its
@@ -134,6 +138,7 @@ class TrackingQuality:
         keys, match = keys[order], np.concatenate(self._match)[order]
         tracks, first, track, length = np.unique(keys, return_index=True, return_inverse=True, return_counts=True)
         cls = np.concatenate(self._track_class)[order][first]
+        first_frame = np.concatenate(self._frame)[order][first]
 
         matched = match != VOID
         identity = _identity(track, length, (match[1:] != match[:-1]) | ~matched[:-1])
@@ -155,11 +160,19 @@ class TrackingQuality:
             fpa = np.zeros_like(tpa)
         l_pair = length[pair_track]
         aq_terms = tpa.astype(np.float64) ** 2 / (l_pair + fpa).astype(np.float64)
-        association = np.bincount(pair_track, weights=aq_terms, minlength=tracks.shape[0]) / length
+        aq_sum = np.bincount(pair_track, weights=aq_terms, minlength=tracks.shape[0])
+        # bincount adds a track's terms one by one; np.sum, as the devkit sums them, does so only below 8 terms.
+        for t in np.flatnonzero(np.bincount(pair_track, minlength=tracks.shape[0]) >= 8):
+            aq_sum[t] = np.sum(aq_terms[pair_track == t])
+        association = aq_sum / length
         association_perfect = (matched_frames / length) ** 2
+        # The devkit's order: scene, class, then the order the tracks entered its per-class dict, the frame where
+        # each is first large enough and, within a frame, those matched there (ascending label) before the others.
+        devkit_order = np.lexsort((tracks % _KEY, ~matched[first], first_frame, cls, tracks // _KEY))
         return _Tracks(cls=cls, length=length, matched=matched_frames,
                        score=np.sqrt(association * identity),
-                       score_perfect_association=np.sqrt(association_perfect * identity_perfect))
+                       score_perfect_association=np.sqrt(association_perfect * identity_perfect),
+                       devkit_order=devkit_order)
 
 
 def pat(pq: float, tq: float) -> float:
