@@ -115,15 +115,38 @@ def check_scene_names(reader: NuScenesReader, scenes: Sequence[str]) -> None:
         )
 
 
-def unfinished_scenes(work_dir: Path, scenes: Sequence[str]) -> list[str]:
-    """Scenes whose final stage is not done (never ran, failed, interrupted, or its file is gone)."""
-    out = []
+def unfinished_scenes(work_dir: Path, scenes: Sequence[str], settings: RunSettings | None = None) -> dict[str, str]:
+    """Scenes whose labels are not those a run with the recorded settings would give now, each with why.
+
+    A scene's labels count only where every stage is done and current: the check of `lptpipe status` (each
+    fingerprint against the recorded settings, the code and the raw inputs' content), since stitch's file can
+    be done and still hold labels of an earlier parameter (after `--only backproject`, say) or of changed inputs.
+    """
+    from lptpipe.pipeline.status import CELL_DONE, work_status
+    from stages import STAGES
+
+    settings = settings if settings is not None else load_settings(work_dir)
+    table = work_status(work_dir, scenes, STAGES, settings.params(), pipeline_resources(settings))
+    out = {}
     for scene in scenes:
-        record = SceneManifest.load(Path(work_dir) / scene, scene).get(FINAL_STAGE)
-        output = Path(work_dir) / scene / f"{FINAL_STAGE}.parquet"
-        if record is None or record.status != STATUS_DONE or not output.is_file():
-            out.append(scene)
+        not_done = [(stage, table.cell(scene, stage)) for stage in table.stages]
+        not_done = [(stage, cell) for stage, cell in not_done if cell.state != CELL_DONE]
+        if not_done:
+            stage, cell = not_done[0]
+            out[scene] = f"{stage} {cell.state}" + (f" ({cell.detail})" if cell.detail else "")
     return out
+
+
+def describe_unfinished(work_dir: Path, unfinished: Mapping[str, str], of: str) -> str:
+    """One message for unfinished_scenes' answer: how many, which and why, and what to run."""
+    shown = "; ".join(f"{scene}: {why}" for scene, why in list(unfinished.items())[:5])
+    more = f"; and {len(unfinished) - 5} more" if len(unfinished) > 5 else ""
+    return (
+        f"{work_dir}: {len(unfinished)} scene(s) of {of} have not finished with the recorded settings: "
+        f"{shown}{more}; "
+        f"run `lptpipe resume --work {work_dir}` (it reruns what is stale, failed or missing) or see "
+        f"`lptpipe status --work {work_dir}`"
+    )
 
 
 # Stage parameters whose labels of scan k also read later scans: the challenge forbids future data in both of
@@ -180,12 +203,9 @@ class WorkDirPredictions:
     """
 
     def __init__(self, work_dir: Path, reader: NuScenesReader, scenes: Sequence[str]) -> None:
-        missing = unfinished_scenes(work_dir, scenes)
-        if missing:
-            raise IncompleteRunError(
-                f"{work_dir}: no finished labels for {len(missing)} of {len(scenes)} scene(s): "
-                f"{', '.join(missing)}; run `lptpipe resume --work {work_dir}` or `lptpipe status --work {work_dir}`"
-            )
+        unfinished = unfinished_scenes(work_dir, scenes)
+        if unfinished:
+            raise IncompleteRunError(describe_unfinished(work_dir, unfinished, f"the {len(scenes)} scored"))
         self.work_dir = Path(work_dir)
         self.reader = reader
         self._scene_of = {scan.token: name for name in scenes for scan in reader.scene(name).keyframes}
@@ -235,6 +255,9 @@ def execute(
     )
 
 
+_STAGING_PREFIX = ".lptpipe-submit-"
+
+
 def write_submission(
     work_dir: Path,
     reader: NuScenesReader,
@@ -244,17 +267,55 @@ def write_submission(
     task: str,
     flags: Mapping[str, bool] | None = None,
 ) -> Any:
-    """Write the challenge submission of `split` from the finished scenes of a work dir, then validate it.
+    """Write the challenge submission of `split` from the finished scenes of a work dir, validated.
 
-    Files of an earlier submission of the split that this one does not write are removed. Returns
-    (the writer's WrittenSubmission, the validator's problems: empty when the folder is valid).
+    Everything is written and validated in a staging folder inside results_dir first, and only a valid
+    submission replaces the split's earlier one (its keyframe files the new one lacks go with it): a failure
+    on the way (a corrupt label file, a full disk, Ctrl-C) or an invalid result leaves results_dir as it was.
+    Returns (the writer's WrittenSubmission, its `stale` the earlier files removed; the validator's problems,
+    with results_dir's paths: empty when the submission was installed).
     """
-    from lptpipe.submission.validator import validate_submission
-    from lptpipe.submission.writer import SubmissionWriter
+    import dataclasses
+    import os
+    import shutil
 
-    writer = SubmissionWriter(results_dir, split, task, flags)
-    for name in scenes:
-        for token, labels in iter_scene_labels(work_dir, reader, name):
-            writer.add(token, labels)
-    written = writer.finish(remove_stale=True)
-    return written, validate_submission(results_dir, reader, split, task=task)
+    from lptpipe.pipeline.lock import pid_alive
+    from lptpipe.submission.layout import npz_dir, submission_json_path
+    from lptpipe.submission.validator import validate_submission
+    from lptpipe.submission.writer import SubmissionWriter, foreign_entries, install_split
+
+    results_dir = Path(results_dir)
+    if results_dir.exists() and not results_dir.is_dir():
+        raise ConfigError(f"--out {results_dir} is a file, not a folder")
+    foreign = foreign_entries(results_dir, split)
+    if foreign:
+        shown = ", ".join(str(p) for p in foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+        raise ConfigError(
+            f"{results_dir}: a submission of {split} replaces {npz_dir(results_dir, split)} and "
+            f"{submission_json_path(results_dir, split).parent} whole, and they hold what no submission writes: "
+            f"{shown}; move it away or give another --out"
+        )
+    results_dir.mkdir(parents=True, exist_ok=True)
+    for leftover in results_dir.glob(f"{_STAGING_PREFIX}{split}-*"):
+        pid = leftover.name.rsplit("-", 1)[-1]
+        if not (pid.isdigit() and pid_alive(int(pid))):  # a submit that was killed
+            shutil.rmtree(leftover, ignore_errors=True)
+    staging = results_dir / f"{_STAGING_PREFIX}{split}-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        writer = SubmissionWriter(staging, split, task, flags)
+        for name in scenes:
+            for token, labels in iter_scene_labels(work_dir, reader, name):
+                writer.add(token, labels)
+        written = writer.finish()
+        problems = validate_submission(staging, reader, split, task=task)
+        if problems:
+            moved = [dataclasses.replace(p, path=results_dir / p.path.relative_to(staging))
+                     if p.path.is_relative_to(staging) else p for p in problems]
+            return dataclasses.replace(written, npz_dir=npz_dir(results_dir, split)), moved
+        stale = install_split(staging, results_dir, split)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    installed = dataclasses.replace(written, npz_dir=npz_dir(results_dir, split),
+                                    submission_json=submission_json_path(results_dir, split), stale=stale)
+    return installed, []

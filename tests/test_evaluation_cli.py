@@ -111,6 +111,28 @@ def test_every_problem_is_listed_before_scoring(mini_root, mini_reader, tmp_path
     assert not out.exists()
 
 
+def test_an_out_that_cannot_be_written_stops_before_scoring(mini_root, mini_reader, tmp_path, monkeypatch) -> None:
+    import importlib
+
+    import lptpipe.commands.eval as eval_command
+    from lptpipe.errors import ConfigError
+
+    results = tmp_path / "results"
+    _write(results, mini_reader)
+    scored = []
+    monkeypatch.setattr(importlib.import_module("lptpipe.evaluation.evaluate"), "score",
+                        lambda *a, **k: scored.append(1))
+    folder = tmp_path / "outdir"
+    folder.mkdir()
+    (tmp_path / "afile").write_text("")
+    for out, message in ((folder, "is a folder; give the metrics file to write"),
+                         (tmp_path / "afile" / "m.json", "afile is a file, not a folder")):
+        with pytest.raises(ConfigError, match=message):
+            eval_command.eval_command(results=results, data=mini_root, version="v1.0-mini", split=SPLIT, out=out,
+                                      progress=False)
+    assert not scored and sorted(p.name for p in folder.iterdir()) == []
+
+
 def test_help_explains_every_option() -> None:
     res = CliRunner().invoke(cli.app, ["eval", "--help"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
     assert res.exit_code == 0

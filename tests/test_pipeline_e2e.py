@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -213,6 +214,75 @@ def test_the_later_view_vote_reruns_only_stitch_and_never_changes_stuff(oracle_r
     code, out = run_val(mini_root, oracle_run)
     assert code == 0 and "2 stage run(s), 10 up to date" in out, out
     assert all(np.array_equal(a, b) for s in VAL for a, b in zip(labels()[s], plain[s], strict=True))
+
+
+def test_submit_and_eval_refuse_stale_labels_until_resume(oracle_run, mini_root, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(oracle_run, work)
+    results = tmp_path / "results"
+    assert cli("submit", "--work", work, "--split", "mini_val", "--out", results)[0] == 0
+    submitted = file_bytes(results)
+    # backproject alone reruns with k = 5: segregate and stitch still hold the labels of k = 3, which the
+    # recorded settings no longer give.
+    code, out = run_val(mini_root, work, "--set", "backproject.k=5", "--only", "backproject")
+    assert code == 0, out
+    code, out = cli("submit", "--work", work, "--split", "mini_val", "--out", results)
+    assert code == 2 and "2 scene(s) of mini_val have not finished" in out, out
+    assert "segregate stale" in out and "upstream backproject changed" in out and "lptpipe resume" in out
+    assert file_bytes(results) == submitted
+    code, out = cli("eval", "--work", work, "--split", "mini_val", "--out", tmp_path / "m.json", "--no-progress")
+    assert code == 2 and "segregate stale" in out and not (tmp_path / "m.json").exists(), out
+    code, out = cli("resume", "--work", work, "--quiet")
+    assert code == 0 and "4 stage run(s), 8 up to date" in out, out
+    code, out = cli("submit", "--work", work, "--split", "mini_val", "--out", results)
+    assert code == 0 and "submission written and valid" in out, out
+    assert file_bytes(results) != submitted
+
+
+def test_a_submit_that_fails_leaves_the_earlier_submission_as_it_was(oracle_run, tmp_path, monkeypatch):
+    from lptpipe.submission.writer import SubmissionWriter, encode_npz
+
+    results = tmp_path / "results"
+    submit = ["submit", "--work", oracle_run, "--split", "mini_val", "--out", results]
+    assert cli(*submit)[0] == 0
+    # An earlier submission of other labels (every track id one higher), with a keyframe file this run lacks.
+    for path in sorted((results / "panoptic" / "mini_val").iterdir()):
+        labels = np.load(path)["data"]
+        path.write_bytes(encode_npz(np.where((labels // 1000 <= 10) & (labels % 1000 > 0), labels + 1, labels)))
+    old = results / "panoptic" / "mini_val" / "0123456789abcdef0123456789abcdef_panoptic.npz"
+    old.write_bytes(path.read_bytes())
+    submitted = file_bytes(results)
+    add = SubmissionWriter.add
+    written = []
+
+    def add_until_the_disk_is_full(self, token, labels):
+        if len(written) == 7:
+            raise OSError(28, "No space left on device")
+        written.append(token)
+        return add(self, token, labels)
+
+    monkeypatch.setattr(SubmissionWriter, "add", add_until_the_disk_is_full)
+    with pytest.raises(OSError, match="No space left"):
+        cli(*submit)
+    # Neither some keyframes of the new run beside those of the old, nor the staging folder.
+    assert file_bytes(results) == submitted and sorted(p.name for p in results.iterdir()) == ["mini_val", "panoptic"]
+    monkeypatch.setattr(SubmissionWriter, "add", add)
+    # What no submission writes is never replaced: the command stops before writing, naming it.
+    notes = results / "panoptic" / "mini_val" / "NOTES.txt"
+    notes.write_text("mine")
+    code, out = cli(*submit)
+    assert code == 2 and "NOTES.txt" in out and "move it away" in out, out
+    assert file_bytes(results) == {**submitted, "panoptic/mini_val/NOTES.txt": b"mine"}
+    notes.unlink()
+    # What a killed submit leaves (a staging folder, a temporary file) goes with the next one.
+    (results / ".lptpipe-submit-mini_val-99999999" / "panoptic").mkdir(parents=True)
+    (results / "panoptic" / "mini_val" / f".{old.name}.tmp4242").write_bytes(b"half")
+    code, out = cli(*submit)
+    assert code == 0 and "removed 1 file(s) of an earlier submission" in out, out
+    assert not old.exists() and len(list(old.parent.iterdir())) == len(submitted) - 2
+    assert sorted(p.name for p in results.iterdir()) == ["mini_val", "panoptic"]
+    assert all(file_bytes(results)[name] != content for name, content in submitted.items() if name.endswith(".npz")
+               and name in file_bytes(results))
 
 
 def test_status_shows_done_then_stale_after_a_scan_changes(broken_copy, tmp_path):

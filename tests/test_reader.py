@@ -47,6 +47,10 @@ def test_scenes_and_splits(mini_reader):
     assert {"scene-0103", "scene-0916"} <= set(val)
     with pytest.raises(DatasetError, match="holds no scene of split test"):
         mini_reader.split_scene_names("test")
+    # A submission or an evaluation takes whole splits only: val is not whole in mini.
+    assert mini_reader.whole_split_scene_names("mini_val") == ["scene-0103", "scene-0916"]
+    with pytest.raises(DatasetError, match=f"split val has 150 scenes; {150 - len(val)} are not in version v1.0-mini"):
+        mini_reader.whole_split_scene_names("val")
 
 
 def test_keyframes_in_order_match_the_devkit(mini_reader, devkit):

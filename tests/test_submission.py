@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from lptpipe.cli import app
 from lptpipe.data.nuscenes import NuScenesReader
-from lptpipe.errors import ConfigError
+from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.manifests import dotted_items
 from lptpipe.submission.layout import npz_path, parse_meta_overrides, submission_json_path, submission_meta
 from lptpipe.submission.validator import Problem, check_submission_json, validate_submission
@@ -507,6 +507,17 @@ def _npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _npz_of_npy_header(header: str, payload: bytes = b"") -> bytes:
+    """An uncompressed .npz whose data.npy has the given header text (version 1.0), then payload."""
+    text = header.encode("latin1")
+    text += b" " * (-(10 + len(text) + 1) % 64) + b"\n"
+    npy = b"\x93NUMPY\x01\x00" + len(text).to_bytes(2, "little") + text + payload
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as archive:
+        archive.writestr("data.npy", npy)
+    return buf.getvalue()
+
+
 BROKEN_FILES = {
     # name: (how the first keyframe's file is replaced, problem kind, does the devkit still run?)
     "float32": (lambda p, lab: _save(p, data=lab.astype(np.float32)), "wrong dtype", False),
@@ -524,6 +535,12 @@ BROKEN_FILES = {
     "wrong key": (lambda p, lab: _save(p, labels=lab), "wrong key", False),
     "bare npy": (lambda p, lab: p.write_bytes(_npy_bytes(lab)), "unreadable file", False),
     "missing": (lambda p, lab: p.unlink(), "missing file", False),
+    # np.load raises a tokenize error on the first, and tries to allocate 20 TB for the second.
+    "garbled header": (lambda p, lab: p.write_bytes(_npz_of_npy_header("{'descr': '<u2', 'shape': (")),
+                       "unreadable file", False),
+    "huge shape": (lambda p, lab: p.write_bytes(_npz_of_npy_header(
+        "{'descr': '<u2', 'fortran_order': False, 'shape': (10000000000000,), }", b"\0" * 64)),
+                   "unreadable file", False),
     "stuff instance": (lambda p, lab: _save(p, data=np.where(lab // 1000 >= 11, lab + 1, lab).astype(np.uint16)),
                        "instance on stuff", True),
 }
@@ -544,6 +561,15 @@ def test_the_validator_flags_what_the_devkit_crashes_on(name, mini_reader, devki
     else:
         with pytest.raises(Exception):  # noqa: B017 - the devkit fails with assorted built-in errors
             devkit_score(devkit_nusc, tmp_path / "res", tmp_path / "out", "segmentation")
+
+
+def test_a_split_the_dataset_holds_only_in_part_is_refused(mini_reader, mini_truth, tmp_path):
+    # mini holds 4 of val's 150 scenes: a submission of those 4 validated as val would crash the devkit (KeyError on
+    # the first missing scene) and be refused by the server.
+    labels = {tok: lab for frames in mini_truth for tok, lab in frames}
+    write_labels(tmp_path / "res", labels)
+    with pytest.raises(DatasetError, match="submissions and the devkit take whole splits only"):
+        validate_submission(tmp_path / "res", mini_reader, "val")
 
 
 def test_cli_user_errors_are_lptpipe_errors(tiny_reader, tmp_path):

@@ -86,6 +86,7 @@ def demo(
     _, problems = write_submission(work, reader, scenes, results, split, "tracking")
     if problems:
         typer.echo(render_problems(problems, results, split), err=True)
+        typer.echo(f"nothing was written: {results} is as it was", err=True)
         raise typer.Exit(1)
     typer.echo(f"submission: {results} is valid ({sum(len(reader.scene(s)) for s in scenes)} keyframes)", err=True)
     future = future_data_problem(work, scenes)

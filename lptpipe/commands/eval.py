@@ -98,7 +98,7 @@ def eval_command(
         settings = load_settings(work)
         reader = NuScenesReader(settings.dataroot, settings.version)
         version = settings.version
-        scenes = reader.split_scene_names(split)
+        scenes = reader.whole_split_scene_names(split)
         not_run = [s for s in scenes if s not in settings.scenes]
         if not_run:
             raise ConfigError(f"{work}: {len(not_run)} scene(s) of {split} were never run here: {', '.join(not_run)}")
@@ -110,6 +110,9 @@ def eval_command(
         out = out if out is not None else Path(work) / f"metrics-{split}-{scored_task}.json"
         source = str(work)
 
+    check_output_path(out)
+    if scored_task == "tracking":
+        check_output_path(tq_breakdown_path(out))
     evaluator = score(reader, split, predictions, task=scored_task, min_inst_points=min_inst_points,
                       progress=progress)
     metrics = evaluator.result()
@@ -129,6 +132,15 @@ def eval_command(
 def tq_breakdown_path(metrics_json: Path) -> Path:
     """Beside the devkit-shaped metrics JSON, which must keep the devkit's keys and nothing else."""
     return metrics_json.with_name(f"{metrics_json.stem}.tq-by-class.json")
+
+
+def check_output_path(path: Path) -> None:
+    """ConfigError unless a file can be written at `path`: checked before scoring, which takes minutes on a split."""
+    if path.is_dir():
+        raise ConfigError(f"--out {path} is a folder; give the metrics file to write, e.g. {path / 'metrics.json'}")
+    parent = next((p for p in path.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise ConfigError(f"--out {path}: {parent} is a file, not a folder")
 
 
 def write_json(path: Path, content: dict) -> None:

@@ -35,8 +35,9 @@ def submit(
     """Write <out>/panoptic/<split>/<lidar_token>_panoptic.npz for every keyframe of the split and
     <out>/<split>/submission.json, then validate the folder as the server and the devkit would.
 
-    Every scene of the split must have finished in the work dir. Files of an earlier submission of the
-    same split in <out> that this one does not write are removed, so the folder holds exactly one run.
+    Every scene of the split must be done in the work dir with its recorded settings (what `lptpipe status`
+    calls done, not stale). The submission is written and validated aside and then replaces the split's
+    earlier one in <out> whole, so the folder holds exactly one run; if anything fails, <out> is left as it was.
     A run whose labels read later scans (stitch.later_view_vote) is refused unless --allow-future-data:
     the challenge forbids future data in both of its lidar tracks.
     """
@@ -45,6 +46,7 @@ def submit(
     from lptpipe.submission.report import render_problems
     from lptpipe.workdir import (
         IncompleteRunError,
+        describe_unfinished,
         future_data_problem,
         load_settings,
         unfinished_scenes,
@@ -55,19 +57,16 @@ def submit(
     flags = parse_meta_overrides(meta or [])
     settings = load_settings(work)
     reader = NuScenesReader(settings.dataroot, settings.version)
-    scenes = reader.split_scene_names(split)
+    scenes = reader.whole_split_scene_names(split)
     not_run = [s for s in scenes if s not in settings.scenes]
     if not_run:
         raise ConfigError(
             f"{work}: {len(not_run)} scene(s) of {split} were never run here: {', '.join(not_run)}; "
             f"run them with `lptpipe run --work {work} --split {split} ...`"
         )
-    missing = unfinished_scenes(work, scenes)
-    if missing:
-        raise IncompleteRunError(
-            f"{work}: {len(missing)} scene(s) of {split} have not finished: {', '.join(missing)}; "
-            f"see `lptpipe status --work {work}`"
-        )
+    unfinished = unfinished_scenes(work, scenes, settings)
+    if unfinished:
+        raise IncompleteRunError(describe_unfinished(work, unfinished, split))
     future = future_data_problem(work, scenes)
     if future and not allow_future_data:
         raise ConfigError(future + ", or pass --allow-future-data for offline use")
@@ -80,5 +79,6 @@ def submit(
         )
     if problems:
         typer.echo(render_problems(problems, out, split), err=True)
+        typer.echo(f"nothing was written: {out} is as it was", err=True)
         raise typer.Exit(1)
     typer.echo(f"submission written and valid: {written.files} keyframes of {len(scenes)} scenes in {out} ({task})")

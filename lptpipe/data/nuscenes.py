@@ -485,6 +485,24 @@ class NuScenesReader:
             raise DatasetError(self.dataroot / self.version, f"version {self.version} holds no scene of split {split}")
         return names
 
+    def whole_split_scene_names(self, split: str) -> list[str]:
+        """Every scene of an official split, in the devkit's order; DatasetError unless this version holds them all.
+
+        What a submission or an evaluation needs: the server takes whole splits only, and the devkit looks up every
+        scene of the split by name (a KeyError on the first one missing)."""
+        names = self.split_scene_names(split)
+        official = official_splits()[split]
+        if len(names) < len(official):
+            present = set(names)
+            missing = [s for s in official if s not in present]
+            shown = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
+            raise DatasetError(
+                self.dataroot / self.version,
+                f"split {split} has {len(official)} scenes; {len(missing)} are not in version {self.version} "
+                f"({shown}), and submissions and the devkit take whole splits only",
+            )
+        return names
+
     def scene(self, name: str) -> Scene:
         entry = self._index["scenes"].get(name)
         if entry is None:

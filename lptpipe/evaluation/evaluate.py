@@ -24,7 +24,6 @@ from lptpipe.evaluation.panoptic_tracking import PanopticTrackingQuality
 from lptpipe.evaluation.semantic import SemanticIoU
 from lptpipe.evaluation.sources import PredictionSource, check_prediction
 from lptpipe.evaluation.tracking_quality import TrackingQuality, pat
-from lptpipe.manifests import official_splits
 from lptpipe.taxonomy import LABEL_DIVISOR, STUFF_CLASSES, THING_CLASSES, load_taxonomy
 
 TASKS = ("segmentation", "tracking")
@@ -120,20 +119,11 @@ def _describe(predictions: PredictionSource, lidar_token: str) -> str:
 
 def split_scenes(reader: NuScenesReader, split: str) -> list[str]:
     """The split's scenes in the devkit's order; every one must be in the dataset, as the devkit needs."""
-    official = official_splits()
-    table_dir = reader.dataroot / reader.version
-    if split not in official:
-        raise DatasetError(table_dir, f"unknown split {split!r}; the official splits are {', '.join(sorted(official))}")
+    names = reader.whole_split_scene_names(split)
     if not reader.has_panoptic:
-        raise DatasetError(table_dir / "panoptic.json",
+        raise DatasetError(reader.dataroot / reader.version / "panoptic.json",
                            "no panoptic ground truth in this version (the test split cannot be scored locally)")
-    present = set(reader.scene_names)
-    missing = [s for s in official[split] if s not in present]
-    if missing:
-        shown = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
-        raise DatasetError(table_dir, f"split {split} has {len(official[split])} scenes; {len(missing)} are not in "
-                           f"version {reader.version} ({shown}), and the devkit scores whole splits only")
-    return list(official[split])
+    return names
 
 
 def evaluate(reader: NuScenesReader, split: str, predictions: PredictionSource, *, task: str = "tracking",

@@ -80,10 +80,15 @@ def live_lock_holder(scene_dir: Path) -> dict[str, Any] | None:
     holder = _read_holder(scene_dir / LOCK_NAME)
     if not holder or holder.get("host") != socket.gethostname() or not isinstance(holder.get("pid"), int):
         return None
+    return holder if pid_alive(holder["pid"]) else None
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process of this pid exists on this host (perhaps another user's)."""
     try:
-        os.kill(holder["pid"], 0)
+        os.kill(pid, 0)
     except ProcessLookupError:
-        return None
+        return False
     except PermissionError:
-        return holder
-    return holder
+        return True
+    return True

@@ -18,8 +18,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import zipfile
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -65,9 +63,10 @@ class ExpectedKeyframe:
 
 
 def expected_keyframes(reader: NuScenesReader, split: str) -> list[ExpectedKeyframe]:
-    """Every LIDAR_TOP keyframe of the split's scenes that the reader holds, in evaluation order."""
+    """Every LIDAR_TOP keyframe of the split, in evaluation order (DatasetError unless the reader holds the
+    whole split: the server takes whole splits only)."""
     out = []
-    for name in reader.split_scene_names(split):
+    for name in reader.whole_split_scene_names(split):
         for i, scan in enumerate(reader.scene(name).keyframes):
             out.append(ExpectedKeyframe(scan.token, name, i, scan.path))
     return out
@@ -237,13 +236,19 @@ def check_panoptic_file(path: Path, num_points: int | None) -> list[tuple[str, s
                     shown = ", ".join(map(repr, keys)) or "none"
                     return [("wrong key", f"no array under key 'data' (keys: {shown}); the devkit fails (KeyError)")]
                 data = npz[NPZ_KEY]
-        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as e:
+        except MemoryError:
+            return [("unreadable file", "its array header declares more data than memory can hold (a corrupt "
+                                        "header); the devkit fails to load it")]
+        except Exception as e:
+            # np.load's errors on a damaged archive are many (BadZipFile, zlib.error, EOFError, ValueError, a
+            # tokenize error from a garbled header...): whatever it raises, the devkit's np.load raises too.
             return [("unreadable file", f"cannot decode ({type(e).__name__}: {e}); the devkit fails to load it")]
 
     problems: list[tuple[str, str]] = []
     if len(keys) > 1:
         others = ", ".join(repr(k) for k in keys if k != NPZ_KEY)
-        problems.append(("wrong key", f"extra arrays {others} beside 'data'; a submission file holds 'data' only"))
+        problems.append(("wrong key", f"extra arrays {others or repr(NPZ_KEY) + ' (twice)'} beside 'data'; a "
+                                      "submission file holds 'data' only"))
     if not isinstance(data, np.ndarray):
         problems.append(("wrong dtype", "'data' is not a numpy array; the devkit fails"))
         return problems

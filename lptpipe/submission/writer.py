@@ -17,6 +17,7 @@ import io
 import json
 import os
 import re
+import shutil
 import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -39,6 +40,8 @@ from lptpipe.submission.layout import (
 # The earliest time a zip entry can record; any fixed value makes the bytes reproducible.
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 _TOKEN = re.compile(r"[A-Za-z0-9_-]+")
+# What write_atomically leaves when killed: `.<name>.tmp<pid>`.
+_LEFTOVER = re.compile(r"\..+\.tmp\d+")
 
 
 class SubmissionError(LptpipeError):
@@ -142,3 +145,41 @@ class SubmissionWriter:
             for p in stale:
                 p.unlink()
         return WrittenSubmission(self.npz_dir, json_path, len(self._written), stale)
+
+
+def foreign_entries(results_dir: Path, split: str) -> list[Path]:
+    """What a submission of `split` in results_dir would replace and did not write: anything in panoptic/<split>/
+    but keyframe files, anything in <split>/ but submission.json. A submission replaces both folders whole."""
+    found = []
+    folder = npz_dir(results_dir, split)
+    if folder.is_dir():
+        found += [p for p in sorted(folder.iterdir())
+                  if not (p.name.endswith(NPZ_SUFFIX) and p.is_file()) and not _LEFTOVER.fullmatch(p.name)]
+    elif folder.exists():
+        found.append(folder)
+    meta = submission_json_path(results_dir, split)
+    if meta.parent.is_dir():
+        found += [p for p in sorted(meta.parent.iterdir()) if p != meta]
+    elif meta.parent.exists():
+        found.append(meta.parent)
+    return found
+
+
+def install_split(staging: Path, results_dir: Path, split: str) -> tuple[Path, ...]:
+    """Move a split's submission, written whole under `staging` (a results folder on the same file system),
+    into results_dir, replacing an earlier one of the split; returns the earlier one's keyframe files that
+    the new one does not have (now removed). Each folder moves by one rename, so a reader of results_dir sees
+    the earlier files or the new ones, never a mix of keyframes."""
+    new_names = {p.name for p in npz_dir(staging, split).glob(f"*{NPZ_SUFFIX}")}
+    old_files = sorted(npz_dir(results_dir, split).glob(f"*{NPZ_SUFFIX}"))
+    replaced = staging / ".replaced"
+    replaced.mkdir()
+    for i, (new, dest) in enumerate(((npz_dir(staging, split), npz_dir(results_dir, split)),
+                                     (submission_json_path(staging, split).parent,
+                                      submission_json_path(results_dir, split).parent))):
+        if dest.exists():
+            os.replace(dest, replaced / str(i))
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(new, dest)
+    shutil.rmtree(replaced)
+    return tuple(npz_dir(results_dir, split) / p.name for p in old_files if p.name not in new_names)
