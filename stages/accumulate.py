@@ -12,11 +12,10 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from lptpipe.geometry.accumulate import MemberScan, check_num_scans, merge_scans, triplet_members
 from lptpipe.pipeline.errors import WorkFileError
-from lptpipe.pipeline.parquet_io import RowGroupWriter
+from lptpipe.pipeline.parquet_io import RowGroupWriter, parquet_schema
 from lptpipe.pipeline.stage import Stage, StageContext
 from stages.common import PipelineResources, keyframe_scan_files, table_files
 
@@ -41,7 +40,7 @@ def inputs(scene: str, params: Mapping[str, Any], resources: PipelineResources) 
 
 def num_scans_of(path: Path) -> int:
     """The triplet size an accumulate output was made with (kept in its schema metadata)."""
-    metadata = pq.read_schema(path).metadata or {}
+    metadata = parquet_schema(path).metadata or {}
     try:
         return int(metadata[b"num_scans"])
     except (KeyError, ValueError):

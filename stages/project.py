@@ -8,12 +8,11 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import ProjectionParams, project_pixels
 from lptpipe.pipeline.errors import WorkFileError
-from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
+from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy, parquet_schema
 from lptpipe.pipeline.stage import Stage, StageContext
 from stages import accumulate
 
@@ -43,7 +42,7 @@ def pixel_point_image(rows: np.ndarray, cols: np.ndarray, kept: np.ndarray, heig
 
 def image_size(path: Path) -> tuple[int, int]:
     """(height, width) of the range images a project output was made for (kept in its schema metadata)."""
-    metadata = pq.read_schema(path).metadata or {}
+    metadata = parquet_schema(path).metadata or {}
     try:
         return int(metadata[b"height"]), int(metadata[b"width"])
     except (KeyError, ValueError):

@@ -11,8 +11,10 @@ from lptpipe.pipeline.parquet_io import (
     RowGroupReader,
     RowGroupWriter,
     column_numpy,
+    footer_problem,
     parquet_row_count,
     parquet_row_groups,
+    parquet_schema,
 )
 
 SCHEMA = pa.schema([("label", pa.uint16()), ("range", pa.float32()), ("xyz", pa.list_(pa.float32(), 3))])
@@ -119,10 +121,27 @@ def test_reader_names_file_column_expected_and_found(tmp_path):
 def test_unreadable_files_are_work_file_errors(tmp_path):
     junk = tmp_path / "junk.parquet"
     junk.write_bytes(b"not parquet at all")
-    with pytest.raises(WorkFileError, match=r"junk\.parquet: not a readable Parquet file"):
+    with pytest.raises(WorkFileError, match=r"junk\.parquet: corrupt Parquet \(.*\); rerun with --from junk$"):
         RowGroupReader(junk, SCHEMA)
+    with pytest.raises(WorkFileError, match=r"junk\.parquet: corrupt Parquet \(.*\); rerun with --from junk$"):
+        parquet_schema(junk)
     with pytest.raises(WorkFileError, match=r"absent\.parquet: not found"):
         parquet_row_count(tmp_path / "absent.parquet")
+
+
+def test_footer_problem_reads_the_footer_only(tmp_path):
+    path = tmp_path / "a.parquet"
+    write(path, triplets())
+    assert footer_problem(path, 100) is None and footer_problem(path, None) is None
+    assert footer_problem(path, 99) == "its footer says 100 rows, the manifest recorded 99"
+    size = path.stat().st_size
+    with path.open("r+b") as f:  # garbage over the leading magic and first page: the footer cannot tell
+        f.write(b"\xff" * 64)
+    assert footer_problem(path, 100) is None
+    path.write_bytes(path.read_bytes()[: size - 1])
+    assert footer_problem(path, 100).startswith("Parquet magic bytes not found in footer")
+    path.write_bytes(b"")
+    assert footer_problem(path, 0) == "Parquet file size is 0 bytes"
 
 
 def test_a_writer_with_no_writes_leaves_an_empty_valid_file(tmp_path):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 import time
 from dataclasses import replace
 
@@ -136,6 +138,30 @@ def test_a_deleted_output_is_rebuilt_and_only_it(toy):
     assert outputs(tmp_path / "work") == first
 
 
+def test_a_damaged_output_is_missing_and_rebuilt_and_only_it(toy):
+    tmp_path, res = toy
+    work = tmp_path / "work"
+    run(tmp_path, res)
+    first = outputs(work)
+    os.truncate(work / "scene-0001" / "square.parquet", 100)  # no footer
+    shutil.copyfile(work / "scene-0002" / "total.parquet", work / "scene-0002" / "numbers.parquet")  # other rows
+    table = work_status(work, stages=STAGES, params=toy_params(tmp_path), resources=res)
+    square = table.cell("scene-0001", "square")
+    assert square.state == "missing" and square.detail.startswith("output square.parquet is damaged (Parquet magic")
+    numbers = table.cell("scene-0002", "numbers")
+    assert (numbers.state, numbers.detail) == (
+        "missing", f"output numbers.parquet is damaged (its footer says {TRIPLETS} rows, the manifest recorded 90)")
+    assert "scene-0001  square: missing: output square.parquet is damaged (" in table.render()
+    only = run(tmp_path, res, only_stage="total", scenes=["scene-0001"])
+    assert only.scene("scene-0001").outcome("total").message.startswith(
+        "cannot run only 'total': upstream stage 'square' has a damaged output file square.parquet (Parquet magic")
+    result = run(tmp_path, res)
+    assert statuses(result) == {**every("skipped"), "scene-0001": {"numbers": "skipped", "square": "ran",
+                                                                   "total": "skipped"},
+                                "scene-0002": {"numbers": "ran", "square": "skipped", "total": "skipped"}}
+    assert outputs(work) == first
+
+
 def test_outputs_without_a_manifest_entry_are_not_trusted(toy):
     tmp_path, res = toy
     run(tmp_path, res)
@@ -186,7 +212,7 @@ def test_only_stage_refuses_missing_or_stale_upstream(toy):
     assert not result.ok and statuses(result) == every("blocked", stages=("total",))
     message = result.scene("scene-0001").outcome("total").message
     assert message == ("cannot run only 'total': upstream stage 'numbers' never ran; run it first "
-                       "(or use from_stage)")
+                       "(or use --from)")
     assert "scene-0003  total: cannot run only 'total'" in result.summary()
     assert not (tmp_path / "work" / "scene-0001" / "total.parquet").exists()
     run(tmp_path, res)
@@ -258,6 +284,29 @@ def test_a_bug_in_an_inputs_function_fails_that_stage_with_its_traceback(toy):
     assert "scene-0002  numbers: KeyError: 'scene-0002' [not run: square, total] (traceback in" in result.summary()
     entry = manifest(tmp_path / "work", "scene-0002")["stages"]["numbers"]
     assert "in broken_inputs" in entry["traceback"]
+
+
+def test_a_planning_failure_keeps_a_done_entry_whose_output_is_intact(toy):
+    tmp_path, res = toy
+    work = tmp_path / "work"
+    run(tmp_path, res)
+    os.truncate(work / "scene-0003" / "numbers.parquet", 100)
+    kept = manifest(work, "scene-0002")
+    result = run(tmp_path, res, stages=(replace(NUMBERS, inputs=broken_inputs), SQUARE, TOTAL))
+    assert statuses(result)["scene-0002"] == {"numbers": "failed", "square": "blocked", "total": "blocked"}
+    assert manifest(work, "scene-0002") == kept
+    # The entry is not where the traceback went, so the summary shows it instead of pointing at the manifest.
+    summary = result.summary()
+    assert "scene-0002  numbers: KeyError: 'scene-0002' [not run: square, total]\n" in summary
+    assert "traceback of scene-0002:\n  planning stage 'numbers':\n  Traceback" in summary
+    assert "in broken_inputs" in summary.split("traceback of scene-0002:")[1]
+    # A damaged output is no work to keep: its entry records the failure.
+    entry = manifest(work, "scene-0003")["stages"]["numbers"]
+    assert entry["status"] == "failed" and "in broken_inputs" in entry["traceback"]
+    assert "scene-0003  numbers: KeyError: 'scene-0003' [not run: square, total] (traceback in" in summary
+    again = run(tmp_path, res)
+    assert statuses(again)["scene-0002"] == every("skipped")["scene-0002"]
+    assert statuses(again)["scene-0003"] == {"numbers": "ran", "square": "skipped", "total": "skipped"}
 
 
 def crash_after_one_row_group(ctx):
@@ -379,12 +428,15 @@ def test_status_reports_done_stale_failed_and_missing(toy):
     table = work_status(work, scenes=SCENES, stages=STAGES, params=params, resources=res)
     assert table.cell("scene-0001", "numbers").detail == "raw inputs changed"
     assert table.cell("scene-0002", "total").state == "missing"
-    assert table.counts() == {"done": 2, "stale": 3, "failed": 0, "missing": 4, "running": 0, "interrupted": 0}
+    assert table.counts() == {"done": 2, "stale": 3, "failed": 0, "missing": 4, "running": 0, "interrupted": 0,
+                              "unreadable": 0}
     text = table.render()
     assert text.splitlines()[0].split() == ["scene", "numbers", "square", "total"]
     assert text.splitlines()[1].split() == ["scene-0001", "stale", "stale", "stale"]
     assert "3 scene(s) x 3 stage(s): 2 done, 3 stale, 4 missing" in text
     assert "scene-0001  numbers: stale: raw inputs changed" in text
+    assert "scene-0002  total: missing: output total.parquet was deleted" in text
+    assert "never ran" not in text  # scene-0003's three missing stages: the grid says enough
     # Without the stages and parameters only what the manifests say can be shown.
     plain = work_status(work)
     assert plain.cell("scene-0001", "numbers").state == "done" and not plain.checked_staleness
@@ -402,6 +454,34 @@ def test_status_shows_failures(toy):
     assert table.cell("scene-0003", "numbers").state == "failed"
     assert "size 3 is not a multiple of 16 bytes" in table.cell("scene-0003", "numbers").detail
     assert table.cell("scene-0003", "square").state == "missing"
+
+
+def test_status_shows_an_unreadable_manifest_or_scene_dir_for_that_scene_only(toy):
+    tmp_path, res = toy
+    work = tmp_path / "work"
+    run(tmp_path, res)
+    (work / "scene-0001" / "manifest.json").write_bytes(b"\xff\xfe{")
+    shutil.rmtree(work / "scene-0003")
+    (work / "scene-0003").write_text("a file where the scene dir was")
+    table = work_status(work, scenes=SCENES, stages=STAGES, params=toy_params(tmp_path), resources=res)
+    bad_manifest = f"{work / 'scene-0001' / 'manifest.json'}: not UTF-8 text ("
+    not_a_dir = f"{work / 'scene-0003'}: is not a directory; move it away to run the scene"
+    for name in STAGES_NAMES:
+        assert table.cell("scene-0001", name).state == "unreadable"
+        assert table.cell("scene-0001", name).detail.startswith(bad_manifest)
+        assert table.cell("scene-0002", name).state == "done"
+        assert (table.cell("scene-0003", name).state, table.cell("scene-0003", name).detail) == ("unreadable",
+                                                                                                 not_a_dir)
+    assert table.counts()["unreadable"] == 6 and not table.complete
+    text = table.render()
+    assert "3 scene(s) x 3 stage(s): 3 done, 6 unreadable" in text
+    assert f"  scene-0001  (scene): unreadable: {bad_manifest}" in text
+    assert f"  scene-0003  (scene): unreadable: {not_a_dir}" in text and text.count("unreadable:") == 2
+    assert work_status(work).scenes == ("scene-0001", "scene-0002")  # listed from the dirs: 0003 is none
+    result = run(tmp_path, res)
+    assert result.scene("scene-0001").error.startswith(bad_manifest)
+    assert (result.scene("scene-0003").error, result.scene("scene-0003").traceback) == (not_a_dir, None)
+    assert result.scene("scene-0002").ok
 
 
 def test_run_config_round_trip_and_errors(tmp_path):
@@ -423,7 +503,7 @@ def test_run_config_round_trip_and_errors(tmp_path):
 
 def test_bad_calls_are_config_errors(toy):
     tmp_path, res = toy
-    with pytest.raises(ConfigError, match="from_stage: unknown stage 'stich'; the stages are numbers, square, total"):
+    with pytest.raises(ConfigError, match="--from: unknown stage 'stich'; the stages are numbers, square, total"):
         run(tmp_path, res, from_stage="stich")
     with pytest.raises(ConfigError, match="exclude each other"):
         run(tmp_path, res, from_stage="square", only_stage="total")

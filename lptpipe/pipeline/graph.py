@@ -64,11 +64,11 @@ class StageGraph:
         """Normal run: all stages, none forced. from_stage: it and its downstream rerun even if up to date,
         the stages before it run only if stale. only_stage: just that one, rerun."""
         if from_stage is not None and only_stage is not None:
-            raise ConfigError("from_stage and only_stage exclude each other; give one")
+            raise ConfigError("--from and --only exclude each other; give one")
         if only_stage is not None:
-            self.check_name(only_stage, "only_stage")
+            self.check_name(only_stage, "--only")
             return Selection(considered=(only_stage,), forced=frozenset({only_stage}), only=only_stage)
         if from_stage is not None:
-            self.check_name(from_stage, "from_stage")
+            self.check_name(from_stage, "--from")
             return Selection(considered=self.names, forced=self.downstream_of(from_stage))
         return Selection(considered=self.names, forced=frozenset())

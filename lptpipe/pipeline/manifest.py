@@ -64,6 +64,9 @@ class StageRecord:
             raise WorkFileError(path, f"entry of stage {stage!r} does not fit this lptpipe version ({e})") from None
         if record.status not in STATUSES:
             raise WorkFileError(path, f"stage {stage!r} has unknown status {record.status!r}")
+        # The fields that name and check its output file: a garbled value must not reach a path or a comparison.
+        if not isinstance(record.output, str) or not (record.rows is None or type(record.rows) is int):
+            raise WorkFileError(path, f"entry of stage {stage!r} has a malformed output or rows field")
         return record
 
 
@@ -81,6 +84,12 @@ class SceneManifest:
             text = path.read_text(encoding="utf-8")
         except FileNotFoundError:
             return cls(path, scene)
+        except NotADirectoryError:
+            raise WorkFileError(scene_dir, "is not a directory; move it away to run the scene") from None
+        except UnicodeDecodeError as e:
+            raise WorkFileError(path, f"not UTF-8 text ({e}); delete it to rerun the scene from scratch") from None
+        except OSError as e:
+            raise WorkFileError(path, f"cannot be read ({e.strerror or e})") from None
         try:
             data = json.loads(text)
         except json.JSONDecodeError as e:

@@ -148,13 +148,33 @@ class RowGroupWriter:
             self._writer = None
 
 
+# What pyarrow raises for a file that is not the Parquet it should be: ArrowInvalid for a missing or
+# truncated footer, OSError for a garbled footer or a page that does not decompress.
+READ_ERRORS = (pa.ArrowException, OSError)
+
+
+def rerun_hint(path: Path) -> str:
+    """How to rebuild a stage output: the runner names it <stage>.parquet (<stage>.parquet.tmp while written)."""
+    return f"rerun with --from {path.name.split('.')[0]}"
+
+
+def _one_line(error: BaseException) -> str:
+    # pyarrow's messages can end in newlines; a WorkFileError is printed as one line.
+    return " ".join(str(error).split()) or type(error).__name__
+
+
+def corrupt_file_error(path: Path, error: BaseException, where: str = "") -> WorkFileError:
+    """The error for a stage output pyarrow cannot read: names the file, the problem and the stage to rerun."""
+    if isinstance(error, FileNotFoundError):
+        return WorkFileError(path, "not found")
+    return WorkFileError(path, f"corrupt Parquet{where} ({_one_line(error)}); {rerun_hint(path)}")
+
+
 def _open(path: Path) -> pq.ParquetFile:
     try:
         return pq.ParquetFile(path)
-    except FileNotFoundError:
-        raise WorkFileError(path, "not found") from None
-    except (pa.ArrowException, OSError) as e:
-        raise WorkFileError(path, f"not a readable Parquet file ({e})") from None
+    except READ_ERRORS as e:
+        raise corrupt_file_error(path, e) from None
 
 
 class RowGroupReader:
@@ -181,7 +201,11 @@ class RowGroupReader:
     def read_row_group(self, index: int, columns: Sequence[str] | None = None) -> pa.Table:
         self._check_index(index)
         self._check_columns(columns)
-        return self._file.read_row_group(index, columns=list(columns) if columns is not None else None)
+        try:
+            return self._file.read_row_group(index, columns=list(columns) if columns is not None else None)
+        except READ_ERRORS as e:
+            # The footer was fine (the file opened) but the pages are not: bytes changed inside the file.
+            raise corrupt_file_error(self.path, e, f" in row group {index}") from None
 
     def iter_row_groups(self, columns: Sequence[str] | None = None) -> Iterator[pa.Table]:
         """One row group at a time, in order: memory stays bounded by the largest row group."""
@@ -213,6 +237,30 @@ class RowGroupReader:
 def parquet_row_count(path: str | Path) -> int:
     """Rows in a Parquet file, from its footer (reads no data)."""
     return _open(Path(path)).metadata.num_rows
+
+
+def parquet_schema(path: str | Path) -> pa.Schema:
+    """The Arrow schema of a Parquet file, with its key-value metadata, from its footer (reads no data)."""
+    path = Path(path)
+    try:
+        return pq.read_schema(path)
+    except READ_ERRORS as e:
+        raise corrupt_file_error(path, e) from None
+
+
+def footer_problem(path: str | Path, rows: int | None) -> str | None:
+    """Why a finished output is not the file its manifest entry recorded, judged from the footer alone
+    (cheap: reads no data), or None when the footer is readable and holds `rows` rows (any, if None).
+
+    A truncated or overwritten file has no readable footer; a file with another row count is not the
+    one the stage wrote. Bytes changed inside the pages pass: only reading the data finds those."""
+    try:
+        found = pq.read_metadata(path).num_rows
+    except READ_ERRORS as e:
+        return _one_line(e)
+    if rows is not None and found != rows:
+        return f"its footer says {found} rows, the manifest recorded {rows}"
+    return None
 
 
 def parquet_row_groups(path: str | Path) -> int:

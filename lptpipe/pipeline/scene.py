@@ -7,7 +7,9 @@ The order of writes makes every kill point safe:
   4. manifest entry -> done (rows, duration).
 Killed before 4, the entry says running, so the next run reruns the stage whatever the output
 file holds; killed during 2, the next run deletes the stray .tmp first. Downstream outputs stay
-valid or not by their own fingerprints, which chain their upstream ones.
+valid or not by their own fingerprints, which chain their upstream ones. A done entry counts only
+while its output's Parquet footer reads and holds the rows the entry recorded, so an output truncated
+or replaced since is rebuilt like a deleted one.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Any
 
 from lptpipe.errors import ConfigError, LptpipeError
 from lptpipe.pipeline.atomic import commit_file
-from lptpipe.pipeline.errors import SceneLockedError, StageOutputError, describe_error
+from lptpipe.pipeline.errors import SceneLockedError, StageOutputError, WorkFileError, describe_error
 from lptpipe.pipeline.graph import Selection, StageGraph
 from lptpipe.pipeline.lock import SceneLock
 from lptpipe.pipeline.manifest import (
@@ -32,7 +34,7 @@ from lptpipe.pipeline.manifest import (
     StageRecord,
     utc_now,
 )
-from lptpipe.pipeline.parquet_io import parquet_row_count
+from lptpipe.pipeline.parquet_io import footer_problem, parquet_row_count
 from lptpipe.pipeline.plan import ScenePlan, StagePlan
 from lptpipe.pipeline.progress import quiet_progress
 from lptpipe.pipeline.result import BLOCKED, FAILED, RAN, SKIPPED, SceneResult, StageOutcome
@@ -57,13 +59,20 @@ def remove_stray_temps(scene_dir: Path) -> list[Path]:
     return removed
 
 
+def output_intact(record: StageRecord, scene_dir: Path) -> bool:
+    """The entry's output file is there with a readable footer of the rows the entry recorded (reads no data):
+    a truncated or replaced file must not count as the stage's work."""
+    path = scene_dir / record.output
+    return path.is_file() and footer_problem(path, record.rows) is None
+
+
 def is_up_to_date(record: StageRecord | None, plan: StagePlan, scene_dir: Path, stage: Stage) -> bool:
     return (
         record is not None
         and record.status == STATUS_DONE
         and record.fingerprint == plan.fingerprint
         and record.output == stage.output_name
-        and (scene_dir / stage.output_name).is_file()
+        and output_intact(record, scene_dir)
     )
 
 
@@ -78,13 +87,15 @@ def upstream_not_ready(stage: Stage, plan: ScenePlan, manifest: SceneManifest) -
             state = "never ran"
         elif record.status != STATUS_DONE:
             state = f"is {record.status}"
-        elif not (manifest.path.parent / output_file_name(up)).is_file():
+        elif not (path := manifest.path.parent / output_file_name(up)).is_file():
             state = "has lost its output file"
+        elif (problem := footer_problem(path, record.rows)) is not None:
+            state = f"has a damaged output file {path.name} ({problem})"
         elif record.fingerprint != up_plan.fingerprint:
             state = "is stale (its parameters, code or inputs changed)"
         else:
             continue
-        return f"cannot run only {stage.name!r}: upstream stage {up!r} {state}; run it first (or use from_stage)"
+        return f"cannot run only {stage.name!r}: upstream stage {up!r} {state}; run it first (or use --from)"
     return None
 
 
@@ -151,6 +162,13 @@ def run_stage(
 
 
 def _planning_failure(stage: Stage, plan: StagePlan, manifest: SceneManifest) -> StageOutcome:
+    """A stage whose inputs cannot be listed or read fails this run. Its entry records the failure, but for a
+    done entry whose output is intact: that output and its fingerprint are still good, and replacing the entry
+    would rerun the stage once the inputs are back (a dataset moved away and back) although nothing changed."""
+    old = manifest.get(stage.name)
+    if (old is not None and old.status == STATUS_DONE and old.output == stage.output_name
+            and output_intact(old, manifest.path.parent)):
+        return StageOutcome(stage.name, FAILED, plan.error)
     record = _record(stage, plan, STATUS_FAILED)
     record.error = plan.error
     record.traceback = plan.traceback
@@ -168,7 +186,9 @@ def _run_stages(
     resources: Any,
     progress: ProgressFn,
     outcomes: list[StageOutcome],
+    tracebacks: list[str],
 ) -> None:
+    """Appends each considered stage's outcome to `outcomes`, and to `tracebacks` those the manifest does not keep."""
     scene_dir = manifest.path.parent
     root_cause: dict[str, str] = {}  # stage that did not succeed in this run -> the failed stage behind it
     for stage in graph.stages:
@@ -183,7 +203,11 @@ def _run_stages(
             continue
         if stage_plan.error is not None:
             root_cause[stage.name] = stage.name
-            outcomes.append(_planning_failure(stage, stage_plan, manifest))
+            outcome = _planning_failure(stage, stage_plan, manifest)
+            if stage_plan.traceback is not None and not outcome.has_traceback:
+                # Its done entry was kept, so the summary is the only place left for the traceback.
+                tracebacks.append(f"planning stage {stage.name!r}:\n{stage_plan.traceback}")
+            outcomes.append(outcome)
             continue
         if selection.only is not None:
             reason = upstream_not_ready(stage, plan, manifest)
@@ -213,17 +237,26 @@ def run_scene(
 ) -> SceneResult:
     """Run the selected stages of one planned scene; never raises for a failure of the scene itself."""
     outcomes: list[StageOutcome] = []
+    tracebacks: list[str] = []
     try:
         scene_dir = Path(work_dir) / plan.scene
-        scene_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            scene_dir.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:
+            raise WorkFileError(scene_dir, "is not a directory; move it away to run the scene") from None
         with SceneLock(scene_dir, plan.scene):
             remove_stray_temps(scene_dir)
             manifest = SceneManifest.load(scene_dir, plan.scene)
-            _run_stages(graph, plan, manifest, selection, resources, progress, outcomes)
+            _run_stages(graph, plan, manifest, selection, resources, progress, outcomes, tracebacks)
     except SceneLockedError as e:
         return SceneResult(plan.scene, tuple(outcomes), error=str(e))
     except Exception as e:
-        tb = None if isinstance(e, LptpipeError) else traceback.format_exc()
-        return SceneResult(plan.scene, tuple(outcomes), error=describe_error(e), traceback=tb)
-    return SceneResult(plan.scene, tuple(outcomes))
+        if not isinstance(e, LptpipeError):
+            tracebacks.append(traceback.format_exc())
+        return SceneResult(plan.scene, tuple(outcomes), error=describe_error(e), traceback=_joined(tracebacks))
+    return SceneResult(plan.scene, tuple(outcomes), traceback=_joined(tracebacks))
+
+
+def _joined(tracebacks: list[str]) -> str | None:
+    return "\n".join(tracebacks) if tracebacks else None
 

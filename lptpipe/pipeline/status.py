@@ -1,12 +1,15 @@
-"""The state of a work dir: scenes x stages, each done, stale, failed, missing, running or interrupted.
+"""The state of a work dir: scenes x stages, each done, stale, failed, missing, running, interrupted or unreadable.
 
     done         output present, entry done, and (if the stages and parameters are given) the
                  fingerprint is the one the current stages, parameters and raw inputs give
     stale        done, but for another fingerprint; `detail` says what changed
     failed       the last attempt raised; `detail` is the error
-    missing      never ran, or its output file is gone
+    missing      never ran, or its output file is gone or damaged (no readable footer, or not the rows
+                 the entry recorded)
     running      the entry says running and the scene's lock holder is alive: another run is on it
     interrupted  the entry says running but nobody holds the scene: a run was killed there
+    unreadable   the scene's manifest (or its dir) is not as lptpipe wrote it: every stage of that
+                 scene, with the problem as the detail; the other scenes are shown as usual
 Without stages and parameters, staleness cannot be computed and done means "done when it ran".
 """
 
@@ -17,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.fingerprint import DigestCache
 from lptpipe.pipeline.graph import StageGraph
 from lptpipe.pipeline.lock import live_lock_holder
@@ -28,6 +32,7 @@ from lptpipe.pipeline.manifest import (
     SceneManifest,
     StageRecord,
 )
+from lptpipe.pipeline.parquet_io import footer_problem
 from lptpipe.pipeline.plan import StagePlan, plan_scene
 from lptpipe.pipeline.stage import Stage
 
@@ -37,7 +42,10 @@ CELL_FAILED = "failed"
 CELL_MISSING = "missing"
 CELL_RUNNING = "running"
 CELL_INTERRUPTED = "interrupted"
-CELL_STATES = (CELL_DONE, CELL_STALE, CELL_FAILED, CELL_MISSING, CELL_RUNNING, CELL_INTERRUPTED)
+CELL_UNREADABLE = "unreadable"
+CELL_STATES = (CELL_DONE, CELL_STALE, CELL_FAILED, CELL_MISSING, CELL_RUNNING, CELL_INTERRUPTED, CELL_UNREADABLE)
+
+NEVER_RAN = "never ran"  # the detail of a missing stage that has no entry: not worth a line of its own
 
 
 @dataclass(frozen=True)
@@ -97,7 +105,7 @@ def stage_cell(
 ) -> StatusCell:
     """The state of one stage of one scene; `stage` and `plan` (both or neither) enable the staleness check."""
     if record is None:
-        return StatusCell(CELL_MISSING, "never ran")
+        return StatusCell(CELL_MISSING, NEVER_RAN)
     if record.status == STATUS_RUNNING:
         if holder is not None:
             return StatusCell(CELL_RUNNING, f"pid {holder.get('pid')}, since {holder.get('started')}")
@@ -106,8 +114,12 @@ def stage_cell(
         return StatusCell(CELL_FAILED, record.error)
     if record.status != STATUS_DONE:
         raise ValueError(f"unknown status {record.status!r}")
-    if not (scene_dir / record.output).is_file():
+    output = scene_dir / record.output
+    if not output.is_file():
         return StatusCell(CELL_MISSING, f"output {record.output} was deleted")
+    problem = footer_problem(output, record.rows)
+    if problem is not None:
+        return StatusCell(CELL_MISSING, f"output {record.output} is damaged ({problem})")
     if plan is not None and stage is not None:
         if plan.fingerprint is None:
             return StatusCell(CELL_STALE, f"cannot be fingerprinted now: {plan.error or 'upstream cannot'}")
@@ -120,6 +132,14 @@ def _scenes_in(work_dir: Path) -> list[str]:
     if not work_dir.is_dir():
         return []
     return sorted(p.name for p in work_dir.iterdir() if (p / MANIFEST_NAME).is_file())
+
+
+def _load_manifest(work_dir: Path, scene: str) -> SceneManifest | WorkFileError:
+    """The scene's manifest, or why it cannot be read: one broken scene must not hide the others."""
+    try:
+        return SceneManifest.load(work_dir / scene, scene)
+    except WorkFileError as e:
+        return e
 
 
 def work_status(
@@ -139,15 +159,20 @@ def work_status(
     graph = StageGraph(stages) if stages is not None else None
     check = graph is not None and params is not None
     digests = digests if digests is not None else DigestCache()
-    manifests = {s: SceneManifest.load(work_dir / s, s) for s in scene_names}
+    manifests = {s: _load_manifest(work_dir, s) for s in scene_names}
+    readable = [m for m in manifests.values() if isinstance(m, SceneManifest)]
     if graph is not None:
         stage_names = graph.names
     else:
-        stage_names = tuple(dict.fromkeys(name for m in manifests.values() for name in m.stages))
+        stage_names = tuple(dict.fromkeys(name for m in readable for name in m.stages))
     cells: dict[tuple[str, str], StatusCell] = {}
     for scene in scene_names:
         scene_dir = work_dir / scene
         manifest = manifests[scene]
+        if isinstance(manifest, WorkFileError):
+            for name in stage_names:
+                cells[(scene, name)] = StatusCell(CELL_UNREADABLE, str(manifest))
+            continue
         holder = live_lock_holder(scene_dir) if scene_dir.is_dir() else None
         plan = plan_scene(graph, params, scene, resources, digests) if check else None
         for name in stage_names:
@@ -170,13 +195,19 @@ def render_status(table: StatusTable) -> str:
     lines.append(f"{len(table.scenes)} scene(s) x {len(table.stages)} stage(s): "
                  + ", ".join(f"{counts[s]} {s}" for s in CELL_STATES if counts[s]))
     if not table.checked_staleness:
-        lines.append("(staleness not checked: give the stages and parameters)")
-    details = [
-        f"  {scene}  {stage}: {cell.state}: {cell.detail}"
-        for scene in table.scenes
-        for stage in table.stages
-        if (cell := table.cell(scene, stage)).state not in (CELL_DONE, CELL_MISSING) and cell.detail
-    ]
+        lines.append("(staleness not checked: the manifests alone were read, as `lptpipe status --fast` does)")
+    details = []
+    for scene in table.scenes:
+        cells = [(stage, table.cell(scene, stage)) for stage in table.stages]
+        unreadable = [cell for _, cell in cells if cell.state == CELL_UNREADABLE]
+        if unreadable:
+            # The same problem for every stage of the scene: said once.
+            details.append(f"  {scene}  (scene): {CELL_UNREADABLE}: {unreadable[0].detail}")
+        details.extend(
+            f"  {scene}  {stage}: {cell.state}: {cell.detail}"
+            for stage, cell in cells
+            if cell.state not in (CELL_DONE, CELL_UNREADABLE) and cell.detail and cell.detail != NEVER_RAN
+        )
     if details:
         lines.append("not done:")
         lines.extend(details)
