@@ -52,7 +52,7 @@ class RunSettings:
     @classmethod
     def from_json(cls, data: Mapping[str, Any], path: Path) -> RunSettings:
         try:
-            return cls(
+            settings = cls(
                 dataroot=str(data["dataroot"]),
                 version=str(data["version"]),
                 scenes=tuple(data["scenes"]),
@@ -62,6 +62,13 @@ class RunSettings:
             )
         except (KeyError, TypeError, ValueError) as e:
             raise WorkFileError(path, f"run settings are incomplete or malformed ({e})") from None
+        # A hand edit must not turn "scene-0061" into ten one-letter scenes.
+        for name, value in (("scenes", data["scenes"]), ("overrides", data.get("overrides", []))):
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise WorkFileError(path, f"run settings: {name!r} must be a list of strings, got {value!r}")
+        if settings.checkpoint is not None and not isinstance(settings.checkpoint, str):
+            raise WorkFileError(path, f"run settings: 'checkpoint' must be a path or null, got {settings.checkpoint!r}")
+        return settings
 
     def params(self) -> StageParams:
         return apply_overrides(load_stage_defaults(), list(self.overrides))
@@ -82,27 +89,67 @@ def load_settings(work_dir: Path) -> RunSettings:
     return RunSettings.from_json(load_run_config(work_dir), Path(work_dir) / RUN_CONFIG_NAME)
 
 
-def record_settings(work_dir: Path, settings: RunSettings) -> RunSettings:
+def record_settings(work_dir: Path, settings: RunSettings, notes: list[str] | None = None) -> RunSettings:
     """Save the settings of a new run, merged with those of earlier runs in the same work dir.
 
-    A work dir belongs to one dataset: another data root or version is refused. Scenes accumulate
-    (earlier ones first), so `resume` and `status` cover every scene the work dir holds.
+    A work dir holds one dataset version and one configuration. Scenes accumulate (earlier ones first), so
+    `resume` and `status` cover every scene the work dir holds; the stage parameters and the checkpoint are
+    the new run's, for every scene (what this changes for the scenes the run does not cover goes to `notes`).
+    Another data root is taken where it holds every scene of the work dir (a moved dataset: fingerprints hash
+    contents, not paths, so only what differs reruns); another version is refused.
     """
     work_dir = Path(work_dir)
     if (work_dir / RUN_CONFIG_NAME).exists():
         old = load_settings(work_dir)
-        same_root = Path(old.dataroot).resolve() == Path(settings.dataroot).resolve()
-        if not same_root or old.version != settings.version:
+        if old.version != settings.version:
             raise ConfigError(
                 f"{work_dir} holds a run of {old.dataroot} ({old.version}); it cannot also hold "
                 f"{settings.dataroot} ({settings.version}): use another --work"
             )
+        if Path(old.dataroot).resolve() != Path(settings.dataroot).resolve():
+            reader = NuScenesReader(settings.dataroot, settings.version)
+            absent = [s for s in old.scenes if s not in set(reader.scene_names)]
+            if absent:
+                raise ConfigError(
+                    f"{work_dir} holds a run of {old.dataroot} ({old.version}); {settings.dataroot} lacks "
+                    f"{len(absent)} of its scenes ({', '.join(absent[:5])}), so it is another dataset: use another "
+                    f"--work"
+                )
+            if notes is not None:
+                notes.append(f"{work_dir} now reads {settings.dataroot} instead of {old.dataroot}; stages rerun "
+                             f"only where the files' content differs")
+        others = [s for s in old.scenes if s not in set(settings.scenes)]
+        if notes is not None and others:
+            changed = settings_change(old, settings)
+            if changed:
+                shown = ", ".join(others[:5]) + (", ..." if len(others) > 5 else "")
+                notes.append(
+                    f"the settings of {work_dir} change for all its scenes ({changed}): the {len(others)} scene(s) "
+                    f"this run does not cover ({shown}) keep their labels, now stale, until `lptpipe resume --work "
+                    f"{work_dir}` reruns them with these settings (a work dir holds one configuration; use another "
+                    f"--work to keep both)"
+                )
         scenes = tuple(dict.fromkeys([*old.scenes, *settings.scenes]))
         settings = RunSettings(
             settings.dataroot, settings.version, scenes, settings.overrides, settings.checkpoint, settings.jobs
         )
     save_run_config(work_dir, settings.to_json())
     return settings
+
+
+def settings_change(old: RunSettings, new: RunSettings) -> str:
+    """What differs between two settings' effective stage parameters and checkpoints, in one line ('' if nothing)."""
+    before, after = old.params(), new.params()
+    changes = [
+        f"{section}.{key}: {before.get(section, {}).get(key)!r} -> {after.get(section, {}).get(key)!r}"
+        for section in sorted(set(before) | set(after))
+        for key in sorted(set(before.get(section, {})) | set(after.get(section, {})))
+        if before.get(section, {}).get(key) != after.get(section, {}).get(key)
+    ]
+    if old.checkpoint != new.checkpoint:
+        shipped = "the shipped model"
+        changes.append(f"checkpoint: {old.checkpoint or shipped} -> {new.checkpoint or shipped}")
+    return ", ".join(changes)
 
 
 def check_scene_names(reader: NuScenesReader, scenes: Sequence[str]) -> None:

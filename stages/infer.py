@@ -103,13 +103,16 @@ def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> Inf
 
 
 def check_params(params: Mapping[str, Any]) -> None:
-    """backend, batch_size and (for the network) a device and autocast that go together; whether this
-    machine has the device is asked when the backend is made, so that a run made on a GPU resumes its
-    later stages on a CPU machine."""
+    """backend, batch_size, the oracle's seed and (for the network) a device and autocast that go together;
+    whether this machine has the device is asked when the backend is made, so that a run made on a GPU resumes
+    its later stages on a CPU machine."""
     backend = backend_name(params)
     batch_size = params["batch_size"]
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ConfigError(f"infer.batch_size must be at least 1, got {batch_size!r}")
+    seed = params["seed"]
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"infer.seed must be an integer >= 0, got {seed!r}")
     check_input_size(params["oracle_input_size"])
     fusion_overrides(params)  # the oracle ignores them, but a value out of range is wrong on any backend
     range_gate(params)

@@ -388,11 +388,53 @@ def test_a_parameter_out_of_range_stops_the_command_before_any_work_and_keeps_th
         ("stitch.iou_threshold=1.5", "stitch.iou_threshold must lie in [0, 1), got 1.5"),
         ("project.height=0", "project.height must be a positive integer, got 0"),
         ("backproject.window=4", "backproject.window must be a positive odd integer, got 4"),
+        ("infer.seed=-1", "infer.seed must be an integer >= 0, got -1"),
     ]:
         code, out = run_val(mini_root, oracle_run, "--set", override)
         assert code == 2 and message in out, out
         assert "stage run(s)" not in out, out
+    # So do a bad --from, an --only whose inputs the new value makes stale, and a checkpoint that is none.
+    (oracle_run.parent / "notes.txt").write_text("not a checkpoint")
+    for extra, message in [
+        (("--set", "backproject.k=7", "--from", "bogus"), "--from: unknown stage 'bogus'"),
+        (("--set", "backproject.k=5", "--only", "stitch"),
+         "--only stitch needs the stages before it done and current with these settings, and they are not: "
+         "scene-0103: backproject stale (parameters k: 3 -> 5)"),
+        (("--backend", "model", "--checkpoint", oracle_run.parent / "none.safetensors"), "model checkpoint not found"),
+        (("--backend", "model", "--checkpoint", oracle_run.parent / "notes.txt"), "notes.txt"),
+    ]:
+        code, out = run_val(mini_root, oracle_run, *extra)
+        assert code == 2 and message in out and "stage run(s)" not in out, out
+    (oracle_run.parent / "notes.txt").unlink()
     assert file_bytes(oracle_run) == before
+
+
+def test_a_run_of_some_scenes_with_new_settings_says_what_it_does_to_the_others(broken_copy, tmp_path):
+    root, work = broken_copy(), tmp_path / "work"
+    one = ["run", "--data", root, "--version", "v1.0-mini", "--work", work, "--backend", "oracle", "--quiet"]
+    assert cli(*one, "--scene", "scene-0103")[0] == 0
+    code, out = cli(*one, "--scene", "scene-0916", "--set", "stitch.iou_threshold=0.2")
+    assert code == 0 and "note: the settings of" in out and "stitch.iou_threshold: 0.3 -> 0.2" in out, out
+    assert "the 1 scene(s) this run does not cover (scene-0103) keep their labels, now stale" in out
+    code, out = cli("status", "--work", work)
+    assert "scene-0103  stitch: stale: parameters iou_threshold: 0.3 -> 0.2" in out, out
+    # The dataset moves: the same scenes elsewhere are the same inputs, so nothing but scene-0103's stitch reruns.
+    moved = broken_copy()
+    code, out = cli(*one[:2], moved, *one[3:], "--scene", "scene-0916", "--set", "stitch.iou_threshold=0.2")
+    assert code == 0 and f"now reads {moved}" in out and "6 up to date" in out, out
+    code, out = cli("resume", "--work", work, "--quiet")
+    assert code == 0 and "1 stage run(s), 11 up to date" in out, out
+    # A dataset without the work dir's scenes is another one.
+    other = tmp_path / "other"
+    assert cli("synth", "--out", other, "--version", "v1.0-mini", "--keyframes", "3", "--scenes", "1")[0] == 0
+    code, out = cli(*one[:2], other, *one[3:], "--scene", NuScenesReader(other, "v1.0-mini").scene_names[0])
+    assert code == 2 and "so it is another dataset" in out, out
+    # A file where the work dir should be.
+    (tmp_path / "afile").write_text("")
+    for args in ([*one[:5], "--work", tmp_path / "afile", "--scene", "scene-0103"],
+                 ["status", "--work", tmp_path / "afile"], ["resume", "--work", tmp_path / "afile" / "w"]):
+        code, out = cli(*args)
+        assert code == 2 and "afile is a file, not a folder" in out, out
 
 
 def test_oracle_on_a_split_without_ground_truth_stops_at_once(tmp_path):

@@ -224,6 +224,36 @@ def test_scan_size_not_a_multiple_of_20(broken_copy):
         scan.load_points()
 
 
+def test_an_empty_scan_is_refused(broken_copy):
+    root = broken_copy()
+    scan = NuScenesReader(root, "v1.0-mini", use_cache=False).scene("scene-0916").keyframes[1]
+    os.unlink(scan.path)
+    scan.path.write_bytes(b"")
+    with pytest.raises(DatasetError, match=rf"{re.escape(scan.path.name)}: scan file is empty \(no points\)"):
+        scan.load_points()
+
+
+@pytest.mark.parametrize("table, field, value", [
+    ("ego_pose", "rotation", [1, 0, 0]),
+    ("ego_pose", "translation", ["a", 0, 0]),
+    ("calibrated_sensor", "rotation", [0, 0, 0, 0]),
+    ("ego_pose", "translation", [float("nan"), 0, 0]),
+])
+def test_a_pose_that_is_none_names_its_table_and_scan(broken_copy, table, field, value):
+    root = broken_copy()
+    records = json.loads(_table(root, table).read_text())
+    token = records[0]["token"]
+    _edit_table(root, table, lambda r: r[0].__setitem__(field, value))
+    reader = NuScenesReader(root, "v1.0-mini", use_cache=False)
+    key = f"{table}_token"
+    victim = next(r["token"] for r in json.loads(_table(root, "sample_data").read_text()) if r[key] == token)
+    scene = next(name for name in reader.scene_names if victim in {
+        s["token"] for s in reader._index["scenes"][name]["keyframes"]})
+    with pytest.raises(DatasetError, match=rf"{table}\.json: the record of sample_data \w+ has no usable pose"):
+        reader.scene(scene)
+    del victim
+
+
 def test_label_file_length_differs_from_its_scan(broken_copy):
     root = broken_copy()
     reader = NuScenesReader(root, "v1.0-mini", use_cache=False)

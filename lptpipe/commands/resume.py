@@ -20,9 +20,13 @@ def resume(
     Stages that are done and current are skipped; those that failed, were killed, or whose inputs or
     parameters changed run again, with everything after them.
     """
+    from lptpipe.inference.model_backend import check_checkpoint_fits
     from lptpipe.workdir import execute, load_settings
 
     settings = load_settings(work)
+    params = settings.params()
+    if params["infer"]["backend"] == "model":
+        check_checkpoint_fits(settings.checkpoint, params)
     result = execute(work, settings, jobs=jobs, show_progress=not quiet)
     typer.echo(result.summary(), err=True)
     if not result.ok:

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from lptpipe.errors import ConfigError
+
+if TYPE_CHECKING:
+    from lptpipe.workdir import RunSettings
 
 
 def run(
@@ -55,13 +58,21 @@ def run(
     ends with a summary of what failed and why, and exits 1.
     """
     from lptpipe.data.nuscenes import NuScenesReader
+    from lptpipe.inference.model_backend import check_checkpoint_fits
+    from lptpipe.manifests import official_splits
+    from lptpipe.pipeline.graph import StageGraph
     from lptpipe.workdir import RunSettings, check_scene_names, execute, record_settings
+    from stages import STAGES
 
     if bool(scene) == bool(split):
         raise ConfigError("give either --scene (one or more) or --split")
+    StageGraph(STAGES).select(from_stage, only_stage)  # an unknown stage fails here, before anything is recorded
     reader = NuScenesReader(data, version)
     scenes = reader.split_scene_names(split) if split else list(dict.fromkeys(scene or []))
     check_scene_names(reader, scenes)
+    if split and len(scenes) < len(official_splits()[split]):
+        typer.echo(f"note: {Path(data) / version} holds {len(scenes)} of the {len(official_splits()[split])} scenes "
+                   f"of split {split}; running those (submit and eval take whole splits only)", err=True)
     overrides = list(set_ or [])
     if backend is not None:
         overrides.append(f"infer.backend={backend}")
@@ -79,10 +90,42 @@ def run(
             f"{Path(data) / version}: no panoptic ground truth (panoptic.json), so the oracle backend cannot run "
             f"on {split or 'these scenes'}; use --backend model"
         )
-    record_settings(work, settings)
+    if params["infer"]["backend"] == "model":
+        check_checkpoint_fits(checkpoint, params)
+    if only_stage is not None:
+        check_only_inputs(work, settings, scenes, only_stage)
+    notes: list[str] = []
+    record_settings(work, settings, notes)
+    for note in notes:
+        typer.echo(f"note: {note}", err=True)
     result = execute(
         work, settings, jobs=jobs, from_stage=from_stage, only_stage=only_stage, scenes=scenes, show_progress=not quiet
     )
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)
+
+
+def check_only_inputs(work: Path, settings: RunSettings, scenes: list[str], only_stage: str) -> None:
+    """ConfigError unless, with the new settings, every stage before `only_stage` is done and current in every
+    scene: --only reruns that stage alone, so settings it cannot run with must not be recorded."""
+    from lptpipe.pipeline.graph import StageGraph
+    from lptpipe.pipeline.status import CELL_DONE, work_status
+    from lptpipe.workdir import pipeline_resources
+    from stages import STAGES
+
+    graph = StageGraph(STAGES)
+    needed = [name for name in graph.names if only_stage in graph.downstream_of(name) and name != only_stage]
+    table = work_status(work, scenes, STAGES, settings.params(), pipeline_resources(settings))
+    blocked = []
+    for scene in scenes:
+        stage = next((name for name in needed if table.cell(scene, name).state != CELL_DONE), None)
+        if stage is not None:
+            cell = table.cell(scene, stage)
+            blocked.append(f"{scene}: {stage} {cell.state}" + (f" ({cell.detail})" if cell.detail else ""))
+    if blocked:
+        shown = "; ".join(blocked[:5]) + ("; ..." if len(blocked) > 5 else "")
+        raise ConfigError(
+            f"--only {only_stage} needs the stages before it done and current with these settings, and they are "
+            f"not: {shown}; run without --only (or with --from) to rerun them; nothing was run or recorded"
+        )

@@ -141,6 +141,8 @@ def scan_point_count(path: Path) -> int:
         raise DatasetError(path, "scan file not found") from e
     if size % POINT_BYTES != 0:
         raise DatasetError(path, f"size {size} bytes is not a multiple of {POINT_BYTES} (5 float32 columns per point)")
+    if size == 0:
+        raise DatasetError(path, "scan file is empty (no points)")
     return size // POINT_BYTES
 
 
@@ -518,6 +520,17 @@ class NuScenesReader:
         for name in names if names is not None else self.scene_names:
             yield self.scene(name)
 
+    def _pose(self, e: dict[str, Any], prefix: str, table: str) -> np.ndarray:
+        """The 4 x 4 transform of a scan's record in `table`, or a DatasetError naming the table and the scan."""
+        try:
+            return make_transform(e[f"{prefix}_t"], e[f"{prefix}_q"])
+        except (ValueError, TypeError) as err:
+            raise DatasetError(
+                self.dataroot / self.version / table,
+                f"the record of sample_data {e['token']} has no usable pose (translation {e[f'{prefix}_t']!r}, "
+                f"rotation {e[f'{prefix}_q']!r}: {err})",
+            ) from None
+
     def _scan(self, e: dict[str, Any]) -> Scan:
         root = self.dataroot
         return Scan(
@@ -526,8 +539,8 @@ class NuScenesReader:
             timestamp=e["timestamp"],
             is_key_frame=e["is_key_frame"],
             path=root / e["filename"],
-            sensor_to_ego=make_transform(e["cs_t"], e["cs_q"]),
-            ego_to_global=make_transform(e["ep_t"], e["ep_q"]),
+            sensor_to_ego=self._pose(e, "cs", "calibrated_sensor.json"),
+            ego_to_global=self._pose(e, "ep", "ego_pose.json"),
             panoptic_path=root / e["panoptic"] if e["panoptic"] else None,
             lidarseg_path=root / e["lidarseg"] if e["lidarseg"] else None,
         )

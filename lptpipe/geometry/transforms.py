@@ -55,6 +55,8 @@ def make_transform(translation: Sequence[float], rotation_wxyz: Sequence[float])
     t = np.asarray(translation, dtype=np.float64)
     if t.shape != (3,):
         raise ValueError(f"translation must have 3 values, got {list(translation)}")
+    if not np.isfinite(t).all():
+        raise ValueError(f"translation must be finite, got {list(translation)}")
     out = np.eye(4, dtype=np.float64)
     out[:3, :3] = quaternion_to_matrix(rotation_wxyz)
     out[:3, 3] = t

@@ -13,8 +13,10 @@ on CUDA only.
 from __future__ import annotations
 
 import contextlib
+import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -23,7 +25,7 @@ import lptpipe
 from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.panoptic import PanopticImage
-from lptpipe.model.checkpoint import load_checkpoint
+from lptpipe.model.checkpoint import load_checkpoint, read_checkpoint_config, read_checkpoint_metadata
 from lptpipe.model.efficientlpt import EfficientLPT, PanopticPrediction
 from lptpipe.model.flip_test import mirror_range_image
 from lptpipe.model.preprocess import panoptic_to_native, prepare_image
@@ -49,6 +51,26 @@ def resolve_checkpoint(path: str | Path | None) -> Path:
     if not resolved.is_file():
         raise ConfigError(f"{resolved}: model checkpoint not found (--checkpoint)")
     return resolved.resolve()
+
+
+def check_checkpoint_fits(path: str | Path | None, params: Mapping[str, Mapping[str, Any]]) -> Path:
+    """The checkpoint resolve_checkpoint gives, checked to be a readable lptpipe checkpoint whose training projected
+    scans as the run's [project] parameters do (ConfigError otherwise): a network fed range images of another size
+    or field of view labels them without complaint, and badly."""
+    checkpoint = resolve_checkpoint(path)
+    read_checkpoint_config(checkpoint)
+    try:
+        trained = json.loads(read_checkpoint_metadata(checkpoint).get("projection") or "{}")
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{checkpoint}: checkpoint metadata 'projection' is not valid JSON ({e})") from None
+    run = params["project"]
+    differ = [key for key in sorted(trained) if key in run and trained[key] != run[key]]
+    if differ:
+        shown = "; ".join(f"{key} {trained[key]!r} in training, {run[key]!r} here" for key in differ)
+        sets = " ".join(f"--set project.{key}={trained[key]}" for key in differ)
+        raise ConfigError(f"{checkpoint}: the network was trained on range images this run's projection does not "
+                          f"make ({shown}): run with {sets}, or with a checkpoint trained on these")
+    return checkpoint
 
 
 def parse_device(device: str, autocast: bool) -> torch.device:

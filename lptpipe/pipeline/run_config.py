@@ -33,6 +33,7 @@ def _json_default(value: Any) -> Any:
 def save_run_config(work_dir: str | Path, config: Mapping[str, Any]) -> Path:
     """Write <work>/run.json atomically (creating the work dir) and return its path."""
     work_dir = Path(work_dir)
+    check_work_dir(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     data = {"format": RUN_CONFIG_FORMAT, "lptpipe_version": __version__, "saved": utc_now(), "config": dict(config)}
     try:
@@ -44,8 +45,16 @@ def save_run_config(work_dir: str | Path, config: Mapping[str, Any]) -> Path:
     return path
 
 
+def check_work_dir(work_dir: Path) -> None:
+    """ConfigError where --work (or a folder above it) is a file."""
+    found = next((p for p in (work_dir, *work_dir.parents) if p.exists()), None)
+    if found is not None and not found.is_dir():
+        raise ConfigError(f"--work {work_dir}: {found} is a file, not a folder")
+
+
 def load_run_config(work_dir: str | Path) -> dict[str, Any]:
     """The `config` saved by save_run_config; a clear error if W is not an lptpipe work dir."""
+    check_work_dir(Path(work_dir))
     path = Path(work_dir) / RUN_CONFIG_NAME
     try:
         text = path.read_text(encoding="utf-8")
