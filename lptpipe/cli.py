@@ -65,6 +65,11 @@ def main() -> None:
     except LptpipeError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
         sys.exit(2)
+    except KeyboardInterrupt:
+        # Every output is renamed into place when complete, so what finished is kept and nothing is half written.
+        typer.secho("interrupted: what had finished is kept; `lptpipe resume --work W` continues a run, "
+                    "`lptpipe train ... --resume` a training", fg=typer.colors.RED, err=True)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

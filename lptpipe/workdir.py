@@ -156,7 +156,7 @@ def check_scene_names(reader: NuScenesReader, scenes: Sequence[str]) -> None:
     unknown = [s for s in scenes if s not in set(reader.scene_names)]
     if unknown:
         raise ConfigError(
-            f"{reader.dataroot / reader.version}: no scene named {', '.join(unknown)}; "
+            f"{reader.dataroot / reader.version}: no scene named {', '.join(map(repr, unknown))}; "
             f"it holds {len(reader.scene_names)} scenes ({', '.join(reader.scene_names[:5])}"
             f"{', ...' if len(reader.scene_names) > 5 else ''})"
         )

@@ -153,6 +153,14 @@ def test_second_run_skips_everything_and_a_parameter_reruns_only_downstream(orac
     # Back to the defaults: the same three stages rerun, and the labels come back byte for byte.
     code, out = run_val(mini_root, oracle_run)
     assert code == 0 and "6 stage run(s), 6 up to date" in out, out
+    # The network's settings do not change what the oracle writes: nothing reruns; its own seed does.
+    network = ("infer.range_gate=0.5", "infer.batch_size=4", "infer.fusion_overlap_thresh=0.3", "infer.flip_test=true")
+    code, out = run_val(mini_root, oracle_run, *(a for item in network for a in ("--set", item)))
+    assert code == 0 and "0 stage run(s), 12 up to date" in out, out
+    assert rerun_stages(mini_root, oracle_run, "8 stage run(s), 4 up to date", "--set", "infer.seed=1") == {
+        ("infer", "backproject", "segregate", "stitch")}
+    code, out = run_val(mini_root, oracle_run)
+    assert code == 0 and "8 stage run(s), 4 up to date" in out, out
 
 
 def test_the_oracle_at_the_lite_input_size_reruns_infer_on_and_scores_below_the_native_oracle(
@@ -373,7 +381,11 @@ def test_bad_command_lines_are_clear_errors(mini_root, tmp_path):
     code, out = cli(
         "run", "--data", mini_root, "--version", "v1.0-mini", "--scene", "scene-9999", "--work", tmp_path / "w"
     )
-    assert code == 2 and "no scene named scene-9999" in out
+    assert code == 2 and "no scene named 'scene-9999'" in out
+    code, out = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--scene", "", "--work", tmp_path / "w")
+    assert code == 2 and "no scene named ''" in out
+    code, out = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--scene", "scene-0103", "--work", mini_root)
+    assert code == 2 and "is the dataset root" in out
     code, out = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--work", tmp_path / "w")
     assert code == 2 and "either --scene" in out
     code, out = cli("resume", "--work", tmp_path / "nowhere")
@@ -519,3 +531,28 @@ def test_oracle_ceiling_at_each_traffic_level(traffic, tmp_path):
     assert cli("submit", "--work", work, "--split", "mini_val", "--out", tmp_path / "r")[0] == 0
     scores = devkit_scores(root, tmp_path / "r", tmp_path / "devkit")
     assert scores["PQ"] >= 0.97 and scores["TQ"] >= 0.95 and scores["PAT"] >= 0.95, scores
+
+
+def test_a_zombie_holds_no_lock():
+    from lptpipe.pipeline.lock import pid_alive
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    deadline = time.monotonic() + 30
+    while Path(f"/proc/{child.pid}/stat").read_bytes().rpartition(b")")[2].split()[0] != b"Z":
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    assert not pid_alive(child.pid)  # exited, not yet reaped: a killed run's pid looks like this
+    child.wait()
+    assert not pid_alive(child.pid) and pid_alive(os.getpid())
+
+
+def test_ctrl_c_says_what_is_kept(monkeypatch, capsys):
+    import lptpipe.cli
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(lptpipe.cli, "app", interrupted)
+    with pytest.raises(SystemExit) as exit_info:
+        lptpipe.cli.main()
+    assert exit_info.value.code == 130 and "interrupted: what had finished is kept" in capsys.readouterr().err

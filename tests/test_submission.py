@@ -344,6 +344,10 @@ def test_submission_json_problems(tmp_path):
 def test_missing_folders(tiny_reader, tmp_path):
     [only] = validate_submission(tmp_path / "nowhere", tiny_reader, "mini_val")
     assert only.kind == "missing folder"
+    from lptpipe.submission.report import render_problems
+
+    assert f"  {tmp_path / 'nowhere'}: results folder not found" in render_problems([only], tmp_path / "nowhere",
+                                                                                     "mini_val")
     (tmp_path / "mini_val").mkdir()
     submission_json_path(tmp_path, "mini_val").write_text(json.dumps({"meta": submission_meta("tracking")}))
     [only] = validate_submission(tmp_path, tiny_reader, "mini_val")

@@ -67,6 +67,8 @@ def run(
     if bool(scene) == bool(split):
         raise ConfigError("give either --scene (one or more) or --split")
     StageGraph(STAGES).select(from_stage, only_stage)  # an unknown stage fails here, before anything is recorded
+    if Path(work).resolve() == Path(data).resolve():
+        raise ConfigError(f"--work {work} is the dataset root: give the run a folder of its own")
     reader = NuScenesReader(data, version)
     scenes = reader.split_scene_names(split) if split else list(dict.fromkeys(scene or []))
     check_scene_names(reader, scenes)

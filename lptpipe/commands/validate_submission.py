@@ -26,8 +26,9 @@ def validate_submission(
     Every LIDAR_TOP keyframe of the split's scenes must have one
     <token>_panoptic.npz holding a 1-D uint16 'data' array, one label per
     point of the scan: class * 1000 + instance, class 0..16, instance 0 on
-    void and stuff. Nothing else may be in the folder, and submission.json
-    must name the task and the sensors used. Exits 1 when anything is wrong.
+    void and stuff. Nothing else may be in panoptic/<split>/ (other splits' folders
+    beside it are left alone), and <split>/submission.json must name the task and
+    the sensors used. Exits 1 when anything is wrong.
     """
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.submission.report import render_problems

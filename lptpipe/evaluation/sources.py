@@ -3,7 +3,8 @@
 A submission folder and a pipeline work dir both feed the evaluator through the same small
 protocol, PredictionSource. Labels are challenge class * 1000 + instance id, one per point of the
 keyframe, in the scan's point order; uint16 is what the challenge specifies, any integer dtype with
-values in range is accepted (the devkit accepts int32 too).
+values in range is accepted (the devkit accepts int32 too). `lptpipe eval --results` validates the folder as
+the server would first, so there an int32 file is a problem to fix rather than a file scored.
 """
 
 from __future__ import annotations

@@ -84,11 +84,17 @@ def live_lock_holder(scene_dir: Path) -> dict[str, Any] | None:
 
 
 def pid_alive(pid: int) -> bool:
-    """Whether a process of this pid exists on this host (perhaps another user's)."""
+    """Whether a process of this pid runs on this host (perhaps another user's); a zombie, killed and not yet
+    reaped by its parent, does not."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            # pid (comm) state ...: comm may hold spaces and parentheses, the state follows the last ')'.
+            return f.read().rpartition(b")")[2].split()[:1] != [b"Z"]
+    except OSError:
+        return True  # no /proc here: os.kill's answer stands

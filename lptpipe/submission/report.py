@@ -10,9 +10,10 @@ from lptpipe.submission.validator import Problem
 
 def _shown(path: Path, results: Path) -> str:
     try:
-        return str(path.relative_to(results))
+        relative = path.relative_to(results)
     except ValueError:
         return str(path)
+    return str(path) if relative == Path() else str(relative)  # the folder itself: not "."
 
 
 def render_problems(problems: Sequence[Problem], results: Path, split: str) -> str:
