@@ -14,7 +14,9 @@ def status(
         bool, typer.Option("--fast", help="Read the manifests only; do not hash inputs to detect stale stages.")
     ] = False,
 ) -> None:
-    """Show, per scene and stage: done, stale (inputs or parameters changed), failed, running, missing."""
+    """Show, per scene and stage: done, stale (inputs or parameters changed), failed, running, interrupted
+    (a run was killed there), missing (never ran, or its output was deleted or damaged), unreadable (the
+    scene's manifest cannot be read)."""
     from lptpipe.pipeline.status import render_status, work_status
     from lptpipe.workdir import load_settings, pipeline_resources
     from stages import STAGES

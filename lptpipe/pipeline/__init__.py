@@ -14,7 +14,7 @@ Import from the modules; this package re-exports nothing.
   scene.py       run_scene(): one scene's stages in this process, under its lock
   pool.py        worker processes for jobs > 1 (a dead worker fails only its scene)
   runner.py      run_pipeline(): the entry point; returns a RunResult (result.py) with summary()
-  status.py      work_status(): scenes x stages (done, stale, failed, missing, running, interrupted)
+  status.py      work_status(): scenes x stages (done, stale, failed, missing, running, interrupted, unreadable)
 
 A stage author writes (stages/project.py):
 
