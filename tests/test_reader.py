@@ -268,6 +268,15 @@ def test_label_file_length_differs_from_its_scan(broken_copy):
         scan.load_panoptic()
 
 
+def test_a_label_file_that_is_no_npz_says_so(broken_copy):
+    root = broken_copy()
+    scan = NuScenesReader(root, "v1.0-mini", use_cache=False).scene("scene-0916").keyframes[0]
+    os.unlink(scan.panoptic_path)
+    scan.panoptic_path.write_bytes(b"garbage, not an archive" * 10)
+    with pytest.raises(DatasetError, match=r"not a readable \.npz file \(neither a zip archive nor an \.npy array\)"):
+        scan.load_panoptic()
+
+
 def test_nan_and_infinite_points_are_reported_and_invalid(broken_copy, caplog):
     root = broken_copy()
     reader = NuScenesReader(root, "v1.0-mini", use_cache=False)

@@ -13,8 +13,6 @@ import hashlib
 import json
 import logging
 import os
-import zipfile
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -169,8 +167,11 @@ def read_panoptic(path: Path, num_points: int) -> np.ndarray:
         raise DatasetError(path, f"no array under key 'data' (keys: {', '.join(e.keys) or 'none'})") from e
     except FileNotFoundError as e:
         raise DatasetError(path, "panoptic label file not found") from e
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-        raise DatasetError(path, f"not a readable .npz file ({e})") from e
+    except Exception as e:
+        # np.load's errors for a damaged file are many; for bytes that are neither a zip nor an .npy it speaks of
+        # pickled data, which would send the user looking for the wrong thing.
+        why = "neither a zip archive nor an .npy array" if "pickled" in str(e) else f"{type(e).__name__}: {e}"
+        raise DatasetError(path, f"not a readable .npz file ({why})") from e
     if labels.ndim != 1:
         raise DatasetError(path, f"labels must be 1-D, got shape {labels.shape}")
     if labels.shape[0] != num_points:
