@@ -414,6 +414,7 @@ def test_a_parameter_out_of_range_stops_the_command_before_any_work_and_keeps_th
          "scene-0103: backproject stale (parameters k: 3 -> 5)"),
         (("--backend", "model", "--checkpoint", oracle_run.parent / "none.safetensors"), "model checkpoint not found"),
         (("--backend", "model", "--checkpoint", oracle_run.parent / "notes.txt"), "notes.txt"),
+        (("--backend", "model", "--checkpoint", oracle_run.parent), "is a folder, not a model checkpoint"),
     ]:
         code, out = run_val(mini_root, oracle_run, *extra)
         assert code == 2 and message in out and "stage run(s)" not in out, out

@@ -160,6 +160,13 @@ def test_missing_table(broken_copy):
         NuScenesReader(root, "v1.0-mini", use_cache=False)
 
 
+def test_no_lidar_sensor_is_named_as_such(broken_copy):
+    root = broken_copy()
+    _edit_table(root, "sensor", lambda r: [rec.__setitem__("channel", "CAM_FRONT") for rec in r])
+    with pytest.raises(DatasetError, match=r"sensor\.json: no LIDAR_TOP sensor with a calibrated_sensor record"):
+        NuScenesReader(root, "v1.0-mini", use_cache=False)
+
+
 def test_malformed_table(broken_copy):
     root = broken_copy()
     _table(root, "sample").write_text('[{"token": "a", ')
@@ -296,6 +303,9 @@ def test_nan_and_infinite_points_are_reported_and_invalid(broken_copy, caplog):
 def test_missing_dataset_and_version(tmp_path, mini_root):
     with pytest.raises(DatasetError, match="dataset root not found"):
         NuScenesReader(tmp_path / "nowhere", "v1.0-mini")
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(DatasetError, match="afile: is a file, not a dataset root"):
+        NuScenesReader(tmp_path / "afile", "v1.0-mini")
     with pytest.raises(DatasetError, match=r"table folder of version v1\.0-trainval not found"):
         NuScenesReader(mini_root, "v1.0-trainval")
     with pytest.raises(DatasetError, match="no scene named 'scene-9999'"):

@@ -288,6 +288,9 @@ def _build_index(dataroot: Path, version: str) -> dict[str, Any]:
                 f"record {cs['token']} points to sensor {cs['sensor_token']} that is not in sensor.json",
             )
     lidar_calib = {tok for tok, cs in calib.items() if sensors[cs["sensor_token"]]["channel"] == LIDAR_CHANNEL}
+    if not lidar_calib:
+        raise DatasetError(paths["sensor"], f"no {LIDAR_CHANNEL} sensor with a calibrated_sensor record: "
+                           "nothing to read")
 
     lidar: dict[str, dict[str, Any]] = {}
     sd_path = paths["sample_data"]
@@ -425,7 +428,8 @@ class NuScenesReader:
         self.dataroot = Path(dataroot)
         self.version = version
         if not self.dataroot.is_dir():
-            raise DatasetError(self.dataroot, "dataset root not found")
+            raise DatasetError(self.dataroot, "is a file, not a dataset root" if self.dataroot.exists()
+                               else "dataset root not found")
         if version not in VERSIONS:
             log.warning("%s: version %r is not one of %s", self.dataroot, version, ", ".join(VERSIONS))
         table_dir = self.dataroot / version

@@ -48,6 +48,9 @@ def resolve_checkpoint(path: str | Path | None) -> Path:
             )
         return DEFAULT_CHECKPOINT
     resolved = Path(path).expanduser()
+    if resolved.is_dir():
+        raise ConfigError(f"{resolved}: is a folder, not a model checkpoint (--checkpoint takes a .safetensors file; "
+                          "a training run's is <run>/model.safetensors)")
     if not resolved.is_file():
         raise ConfigError(f"{resolved}: model checkpoint not found (--checkpoint)")
     return resolved.resolve()
