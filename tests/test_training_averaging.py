@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -117,7 +118,52 @@ def test_metadata_names_the_members_and_keeps_what_they_share(members) -> None:
     metadata = averaged_metadata(members)
     assert metadata["data"] == "synthetic trainval"
     assert "iteration" not in metadata  # 1, 2 and 3: not shared
-    assert json.loads(metadata["averaged_from"]) == [{"file": p.name, "sha256": sha256(p)} for p in members]
+    assert json.loads(metadata["averaged_from"]) == [
+        {"file": p.name, "sha256": sha256(p)} for p in members
+    ]
+
+
+def test_members_of_one_name_are_told_apart(members, tmp_path) -> None:
+    # Runs' final models are all model.safetensors: the record tells them apart by digest.
+    paths = []
+    for i, member in enumerate(members[:2]):
+        (tmp_path / f"run{i}").mkdir()
+        paths.append(Path(shutil.copy(member, tmp_path / f"run{i}" / "model.safetensors")))
+    out = tmp_path / "soup.safetensors"
+    code, output = cli("average", *paths, "--out", out)
+    assert code == 0, output
+    record = json.loads(read_checkpoint_metadata(out)["averaged_from"])
+    assert [m["file"] for m in record] == ["model.safetensors"] * 2  # what readers of the old record read
+    assert [m["sha256"] for m in record] == [sha256(p) for p in members[:2]]
+
+
+def test_a_member_given_twice_is_refused(members, tmp_path) -> None:
+    out = tmp_path / "soup.safetensors"
+    code, output = cli("average", members[0], members[1], members[0], "--out", out)
+    assert code == 2
+    assert f"{members[0]}: the same file as {members[0]} (sha256 {sha256(members[0])[:12]}" in output
+    copy = Path(shutil.copy(members[1], tmp_path / "copy.safetensors"))
+    code, output = cli("average", members[0], members[1], copy, "--out", out)
+    assert code == 2 and f"{copy}: the same content as {members[1]}" in output
+    assert not out.exists()
+
+
+def test_an_out_that_cannot_be_a_file_is_refused_before_any_work(members, tmp_path, monkeypatch) -> None:
+    import lptpipe.training.averaging as averaging
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("averaged although --out cannot be written")
+
+    monkeypatch.setattr(averaging, "average_checkpoints", no_work)
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    code, output = cli("average", *members, "--out", folder, "--force")
+    assert code == 2 and f"{folder}: is a folder; --out names the checkpoint file" in output
+    assert list(folder.iterdir()) == []
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("a file")
+    code, output = cli("average", *members, "--out", blocker / "soup.safetensors")
+    assert code == 2 and f"{blocker} is a file and not a folder" in output
 
 
 def test_command_writes_a_checkpoint_that_runs(members, tmp_path) -> None:

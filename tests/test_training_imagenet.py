@@ -160,6 +160,77 @@ def test_mismatched_and_unexpected_tensors_are_listed(timm_state):
     assert "mismatched  blocks.3.2.conv_dw.weight: state dict [7, 1, 3, 3]" in report.summary("x")
 
 
+def test_any_shape_mismatch_is_refused_and_the_backbone_left_alone(tmp_path, timm_state, saved_both_ways):
+    # One tensor of another shape among 500 that fit (a near variant, a hand-edited file): refused, not half-loaded.
+    state = dict(timm_state)
+    state["blocks.3.2.conv_dw.weight"] = torch.zeros(7, 1, 3, 3)
+    path = tmp_path / "almost.safetensors"
+    save_file(state, str(path))
+    backbone = b5_backbone()
+    before = {k: v.clone() for k, v in backbone.state_dict().items()}
+    ours = list(before["blocks.3.2.conv_dw.weight"].shape)
+    with pytest.raises(ConfigError, match=rf"almost\.safetensors: 1 tensor\(s\) of this ImageNet state dict have "
+                                          rf"another shape .*: blocks\.3\.2\.conv_dw\.weight: state dict "
+                                          rf"\[7, 1, 3, 3\] vs backbone \[{', '.join(map(str, ours))}\]$"):
+        init_backbone_from_imagenet(backbone, path)
+    assert all(torch.equal(v, before[k]) for k, v in backbone.state_dict().items())
+    # The wrong variant: B5's tensors into a B4 backbone (narrower and shallower).
+    saved_b5 = saved_both_ways["safetensors"]
+    with pytest.raises(ConfigError, match=r"tf_efficientnet_b5\.safetensors: \d{3} tensor\(s\) .*another shape"
+                                          r".*\(and \d+ more\)$"):
+        init_backbone_from_imagenet(efficientnet_features("b4", 5, (12.0, 9.0)), saved_b5)
+
+
+def test_the_pcm_is_never_overwritten(timm_state):
+    # A dump of lptpipe's own backbone holds the PCM, whose range mean and std are the run's input normalisation.
+    backbone = b5_backbone()
+    pcm = {k: v.clone() for k, v in backbone.state_dict().items() if k.startswith("pcm.")}
+    assert sorted(pcm) == ["pcm.range_mean", "pcm.range_std", "pcm.weight"]
+    state = {**timm_state, **{k: v + 1 for k, v in pcm.items()}}
+    report = load_imagenet_backbone(backbone, state)
+    assert all(torch.equal(backbone.state_dict()[k], v) for k, v in pcm.items())
+    assert {name for name, why in report.dropped if why.startswith("proximity")} == set(pcm)
+    assert set(pcm) <= set(report.not_loaded) and not set(pcm) & set(report.loaded)
+
+
+def test_integer_and_non_finite_tensors_are_refused_by_name(tmp_path, timm_state):
+    state = dict(timm_state)
+    state["bn2.running_var"] = torch.full_like(state["bn2.running_var"], float("inf"))
+    state["conv_head.weight"] = state["conv_head.weight"].to(torch.int64)
+    state["bn1.num_batches_tracked"] = torch.tensor(3.5)
+    path = tmp_path / "unusable.safetensors"
+    save_file(state, str(path))
+    backbone = b5_backbone()
+    before = backbone.state_dict()["bn2.running_var"].clone()
+    with pytest.raises(ConfigError) as error:
+        init_backbone_from_imagenet(backbone, path)
+    message = str(error.value)
+    assert message.startswith(f"{path}: 3 tensor(s) of this ImageNet state dict cannot initialise the backbone: ")
+    assert "bn1.num_batches_tracked: torch.float32 tensor where the backbone has an integer one (torch.int64)" in (
+        message
+    )
+    assert "bn2.running_var: holds 2048 NaN or inf values" in message
+    assert "conv_head.weight: torch.int64 tensor where the backbone has a float one (torch.float32)" in message
+    assert torch.equal(backbone.state_dict()["bn2.running_var"], before)
+
+
+def test_a_pickle_of_objects_is_refused_without_advising_to_unpickle_it(tmp_path):
+    path = tmp_path / "objects.pth"
+    torch.save({"bn1.weight": torch.zeros(48), "extra": Path("x")}, path)
+    with pytest.raises(ConfigError) as error:
+        read_state_dict(path)
+    message = str(error.value)
+    assert message.startswith(f"{path}: torch.load(weights_only=True) refused it: it pickles a Python object (")
+    assert "lptpipe never unpickles objects" in message
+    assert "weights_only=False" not in message and "weights_only` set to `False" not in message
+    garbage = tmp_path / "garbage.pth"
+    garbage.write_bytes(b"not a torch file")
+    with pytest.raises(ConfigError, match=r"garbage\.pth: .*it is not a plain torch tensor file\. lptpipe never "
+                                          r"unpickles objects") as error:
+        read_state_dict(garbage)
+    assert "weights_only=False" not in str(error.value)
+
+
 def test_wrapped_state_dict_is_unwrapped(tmp_path, timm_state):
     path = tmp_path / "wrapped.pth"
     torch.save({"state_dict": {k: timm_state[k] for k in ("bn1.weight", "bn1.bias")}, "epoch": 3}, path)

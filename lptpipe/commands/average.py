@@ -21,11 +21,17 @@ def average(
     Runs that start from the same model and train on by the same schedule (e.g. several `lptpipe train
     --init-from` cycles from one checkpoint, with different --seed) end near each other, and the mean of their
     weights is often better than any one of them. Every floating tensor, BatchNorm statistics included, is the
-    members' mean. The checkpoint records its members' file names and sha256 digests.
+    members' mean. Each checkpoint may be given once (by content). The checkpoint records its members' file
+    names and sha256 digests.
     """
     from lptpipe.errors import ConfigError
     from lptpipe.training.averaging import write_average
 
+    if out.is_dir():
+        raise ConfigError(f"{out}: is a folder; --out names the checkpoint file to write (.safetensors)")
+    above = next((p for p in out.parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise ConfigError(f"{out}: cannot be written, {above} is a file and not a folder")
     if out.exists() and not force:
         raise ConfigError(f"{out}: already exists; pass --force to replace it")
     if out.resolve() in {p.resolve() for p in checkpoints}:

@@ -133,6 +133,7 @@ def train(
     """
     from lptpipe.training.loop import run_training
     from lptpipe.training.resolve import TrainOptions, resolve
+    from lptpipe.training.run_dir import RunLock
 
     def echo(message: str) -> None:
         typer.echo(message, err=True)
@@ -157,5 +158,7 @@ def train(
         overrides=tuple(set_ or ()),
         progress=not quiet,
     )
-    setup, resuming = resolve(options, echo)
-    run_training(setup, resume=resuming)
+    # Locked before resolve reads the folder: what it checks (fresh, same run, latest checkpoint) stays true.
+    with RunLock(out):
+        setup, resuming = resolve(options, echo)
+        run_training(setup, resume=resuming)

@@ -1,4 +1,5 @@
-"""One lock per scene work dir, so two lptpipe runs never write the same scene.
+"""One lock per folder a process writes, so two lptpipe runs never write the same scene (SceneLock) or train the
+same run folder (lptpipe.training.run_dir.RunLock): both are a FolderLock.
 
 fcntl.flock on <scene>/lptpipe.lock, non-blocking: the second run fails that scene at once, naming
 the holder. The kernel drops a flock when its process dies, however it dies, so a killed run never
@@ -16,6 +17,7 @@ import socket
 from pathlib import Path
 from typing import Any
 
+from lptpipe.errors import LptpipeError
 from lptpipe.pipeline.errors import SceneLockedError
 from lptpipe.pipeline.manifest import utc_now
 
@@ -30,13 +32,21 @@ def _read_holder(path: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
-class SceneLock:
-    """`with SceneLock(scene_dir, scene):` holds the scene's lock or raises SceneLockedError."""
+class FolderLock:
+    """`with FolderLock(folder):` holds <folder>/lptpipe.lock or raises locked_error(holder) at once.
 
-    def __init__(self, scene_dir: Path, scene: str) -> None:
-        self.path = scene_dir / LOCK_NAME
-        self.scene = scene
+    Subclasses say what is locked in locked_error, and may act in before_unlock while still holding it."""
+
+    def __init__(self, folder: Path) -> None:
+        self.path = Path(folder) / LOCK_NAME
         self._fd: int | None = None
+
+    def locked_error(self, holder: dict[str, Any]) -> Exception:
+        return LptpipeError(f"{self.path.parent} is in use by another lptpipe process (pid {holder.get('pid')}); "
+                            f"lock file {self.path}")
+
+    def before_unlock(self) -> None:
+        """Called on release with the lock file emptied and the lock still held."""
 
     def acquire(self) -> None:
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -44,13 +54,7 @@ class SceneLock:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            holder = _read_holder(self.path) or {}
-            pid = holder.get("pid", "unknown")
-            started = holder.get("started", "unknown")
-            raise SceneLockedError(
-                f"scene {self.scene} is being processed by another lptpipe run (pid {pid}, started {started}); "
-                f"lock file {self.path}"
-            ) from None
+            raise self.locked_error(_read_holder(self.path) or {}) from None
         info = {"pid": os.getpid(), "host": socket.gethostname(), "started": utc_now()}
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps(info).encode(), 0)
@@ -61,17 +65,32 @@ class SceneLock:
             return
         try:
             os.ftruncate(self._fd, 0)
+            self.before_unlock()
             fcntl.flock(self._fd, fcntl.LOCK_UN)
         finally:
             os.close(self._fd)
             self._fd = None
 
-    def __enter__(self) -> SceneLock:
+    def __enter__(self) -> FolderLock:
         self.acquire()
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+class SceneLock(FolderLock):
+    """`with SceneLock(scene_dir, scene):` holds the scene's lock or raises SceneLockedError."""
+
+    def __init__(self, scene_dir: Path, scene: str) -> None:
+        super().__init__(scene_dir)
+        self.scene = scene
+
+    def locked_error(self, holder: dict[str, Any]) -> Exception:
+        return SceneLockedError(
+            f"scene {self.scene} is being processed by another lptpipe run (pid {holder.get('pid', 'unknown')}, "
+            f"started {holder.get('started', 'unknown')}); lock file {self.path}"
+        )
 
 
 def live_lock_holder(scene_dir: Path) -> dict[str, Any] | None:

@@ -77,9 +77,35 @@ def average_checkpoints(paths: Sequence[str | Path]) -> EfficientLPT:
     return reference.eval()
 
 
-def averaged_metadata(paths: Sequence[str | Path]) -> dict[str, str]:
-    """What an averaged checkpoint records: its members (file name and sha256) and the metadata all of them share."""
+def distinct_members(paths: Sequence[str | Path]) -> list[str]:
+    """The sha256 of each checkpoint; ConfigError naming them if two have the same content.
+
+    A member given twice (or two copies of one file) would silently weigh double in the mean.
+    """
     paths = [Path(p) for p in paths]
+    missing = [p for p in paths if not p.is_file()]
+    if missing:
+        raise ConfigError(f"{missing[0]}: checkpoint file not found")
+    digests = [sha256(p) for p in paths]
+    first_of: dict[str, Path] = {}
+    for path, digest in zip(paths, digests, strict=True):
+        if digest in first_of:
+            same = "the same file" if first_of[digest].resolve() == path.resolve() else "the same content"
+            raise ConfigError(f"{path}: {same} as {first_of[digest]} (sha256 {digest[:12]}...); each checkpoint "
+                              f"may be averaged once")
+        first_of[digest] = path
+    return digests
+
+
+def averaged_metadata(paths: Sequence[str | Path], digests: Sequence[str] | None = None) -> dict[str, str]:
+    """What an averaged checkpoint records: its members and the metadata all of them share.
+
+    Each member is {"file": its name, "sha256": its digest}: the digest tells members apart where every one is
+    some run's model.safetensors, and no path of this machine enters the file. `digests`: the members' sha256,
+    if known.
+    """
+    paths = [Path(p) for p in paths]
+    digests = list(digests) if digests is not None else [sha256(p) for p in paths]
     member_metadata = [
         {k: v for k, v in read_checkpoint_metadata(p).items() if k not in RESERVED_KEYS} for p in paths
     ]
@@ -87,12 +113,16 @@ def averaged_metadata(paths: Sequence[str | Path]) -> dict[str, str]:
         key: value for key, value in member_metadata[0].items()
         if key != AVERAGED_FROM_KEY and all(m.get(key) == value for m in member_metadata[1:])
     }
-    members = [{"file": p.name, "sha256": sha256(p)} for p in paths]
+    members = [
+        {"file": p.name, "sha256": d} for p, d in zip(paths, digests, strict=True)
+    ]
     return {**shared, AVERAGED_FROM_KEY: json.dumps(members)}
 
 
 def write_average(paths: Sequence[str | Path], out: str | Path) -> EfficientLPT:
-    """Average the checkpoints and save the result to out (atomically), with averaged_metadata."""
+    """Average distinct checkpoints (distinct_members) and save the result to out (atomically), with
+    averaged_metadata."""
+    digests = distinct_members(paths)
     model = average_checkpoints(paths)
-    save_checkpoint(out, model, metadata=averaged_metadata(paths))
+    save_checkpoint(out, model, metadata=averaged_metadata(paths, digests))
     return model

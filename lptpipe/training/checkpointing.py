@@ -13,6 +13,7 @@ committed, so a run keeps its last checkpoint (and, at the end, the final one an
 from __future__ import annotations
 
 import base64
+import binascii
 import hashlib
 import json
 import os
@@ -65,13 +66,38 @@ def rng_state() -> dict[str, Any]:
 
 
 def _state_tensor(text: str) -> torch.Tensor:
-    return torch.frombuffer(bytearray(base64.b64decode(text)), dtype=torch.uint8)
+    return torch.frombuffer(bytearray(base64.b64decode(text, validate=True)), dtype=torch.uint8)
 
 
-def restore_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(_state_tensor(state["torch"]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([_state_tensor(s) for s in state["cuda"]])
+def check_rng_state(state: Any, path: Path) -> None:
+    """ConfigError naming `path` unless `state` is an RNG record that restore_rng_state can restore.
+
+    The CPU state is tried on a forked RNG (torch alone knows which bytes it accepts); CUDA states are checked
+    for their encoding only, since this machine may have no GPU to try them on.
+    """
+    if not isinstance(state, dict) or not isinstance(state.get("torch"), str):
+        raise ConfigError(f"{path}: damaged training state: 'rng' holds no torch RNG state")
+    cuda = state.get("cuda", [])
+    if not isinstance(cuda, list) or not all(isinstance(s, str) for s in cuda):
+        raise ConfigError(f"{path}: damaged training state: 'rng.cuda' is not a list of RNG states")
+    try:
+        for text in cuda:
+            _state_tensor(text)
+        with torch.random.fork_rng(devices=[]):
+            torch.set_rng_state(_state_tensor(state["torch"]))
+    except (binascii.Error, ValueError, RuntimeError) as e:
+        raise ConfigError(f"{path}: damaged training state: its RNG state cannot be restored ({e})") from None
+
+
+def restore_rng_state(state: dict[str, Any], path: Path) -> None:
+    """Restore the RNG states of rng_state(); ConfigError naming `path` (the state file) if they do not fit."""
+    check_rng_state(state, path)
+    try:
+        torch.set_rng_state(_state_tensor(state["torch"]))
+        if "cuda" in state and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all([_state_tensor(s) for s in state["cuda"]])
+    except (ValueError, RuntimeError) as e:
+        raise ConfigError(f"{path}: damaged training state: its RNG state cannot be restored ({e})") from None
 
 
 def momentum_tensors(model: nn.Module, optimizer: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
@@ -172,12 +198,39 @@ def read_training_state(folder: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: unreadable training state ({e})") from e
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
         raise ConfigError(f"{path}: not a training state of format {STATE_FORMAT}")
-    for file, digest in state.get("sha256", {}).items():
+    _check_state_record(state, path)
+    for file, digest in state["sha256"].items():
         if not (folder / file).is_file():
             raise ConfigError(f"{folder / file}: missing from the checkpoint")
         if sha256(folder / file) != digest:
             raise ConfigError(f"{folder / file}: content differs from the checkpoint's record (corrupt file?)")
     return state
+
+
+def _is_count(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _check_state_record(state: dict[str, Any], path: Path) -> None:
+    """What a resume reads from state.json is there and of its type, so a hand-edited file is an error naming
+    it and the field, not a KeyError or a RuntimeError deep in the loop."""
+    if not _is_count(state.get("iteration")):
+        raise ConfigError(f"{path}: damaged training state: 'iteration' must be a non-negative integer, got "
+                          f"{state.get('iteration')!r}")
+    sampler = state.get("sampler")
+    if not isinstance(sampler, dict):
+        raise ConfigError(f"{path}: damaged training state: no 'sampler' (the data order's position)")
+    bad = [key for key in ("num_items", "batch_size") if not _is_count(sampler.get(key))]
+    if bad:
+        raise ConfigError(f"{path}: damaged training state: sampler.{', sampler.'.join(bad)} must be "
+                          f"non-negative integers")
+    digests = state.get("sha256")
+    if not isinstance(digests, dict) or set(digests) != {MODEL_FILE, OPTIMIZER_FILE}:
+        raise ConfigError(f"{path}: damaged training state: 'sha256' must hold the digests of {MODEL_FILE} and "
+                          f"{OPTIMIZER_FILE}")
+    if not isinstance(state.get("grad_scaler"), dict | None):
+        raise ConfigError(f"{path}: damaged training state: 'grad_scaler' must be a table or null")
+    check_rng_state(state.get("rng"), path)
 
 
 def read_momentum(folder: Path) -> dict[str, torch.Tensor]:

@@ -114,6 +114,15 @@ def _record_reschedule(out: Path, setup: TrainingSetup, training: TrainingConfig
     )
 
 
+def model_metadata(setup: TrainingSetup) -> dict[str, str]:
+    """What every checkpoint of the run records besides its iteration: how it was trained, and on what."""
+    return {
+        "training": json.dumps(setup.training.to_dict(), sort_keys=True),
+        "projection": json.dumps(setup.identity.get("project", {}), sort_keys=True),
+        "data": json.dumps({k: setup.identity.get(k) for k in ("version", "split")}, sort_keys=True),
+    }
+
+
 def _save_final(final: Path, model: torch.nn.Module, metadata: dict[str, str]) -> None:
     from lptpipe.model.checkpoint import save_checkpoint
 
@@ -162,8 +171,8 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
         if start >= training.iterations:
             setup.echo(f"{out}: the run already finished its {training.iterations} iterations; nothing to do")
             final = out / FINAL_MODEL
-            if not final.is_file():
-                _save_final(final, model, {"iteration": str(start)})
+            if not final.is_file():  # killed between its last checkpoint and the final model: as a finish writes it
+                _save_final(final, model, {**model_metadata(setup), "iteration": str(start)})
             return TrainingOutcome(start_iteration=start, iterations=training.iterations, final_model=final)
         setup.echo(f"resuming {out} at iteration {start} of {training.iterations} (lr {schedule.lr(start):.6g})")
     else:
@@ -218,14 +227,10 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
         ckpt.restore_momentum(model, optimizer, ckpt.read_momentum(folder), folder / ckpt.OPTIMIZER_FILE)
         if state.get("grad_scaler") and scaler.is_enabled():
             scaler.load_state_dict(state["grad_scaler"])
-        ckpt.restore_rng_state(state["rng"])
+        ckpt.restore_rng_state(state["rng"], folder / ckpt.STATE_FILE)
     setup.dataset.normalisation = normalisation
 
-    metadata = {
-        "training": json.dumps(training.to_dict(), sort_keys=True),
-        "projection": json.dumps(setup.identity.get("project", {}), sort_keys=True),
-        "data": json.dumps({k: setup.identity.get(k) for k in ("version", "split")}, sort_keys=True),
-    }
+    metadata = model_metadata(setup)
 
     def checkpoint(iteration: int, last_entry: dict[str, Any]) -> None:
         state_out = {

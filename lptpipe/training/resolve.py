@@ -22,8 +22,8 @@ from lptpipe.geometry.accumulate import check_num_scans
 from lptpipe.manifests import load_manifest
 from lptpipe.pipeline.params import apply_overrides
 from lptpipe.training.config import TrainingConfig, load_training_config
-from lptpipe.training.loop import TrainingSetup, resolve_device
-from lptpipe.training.run_dir import check_fresh_out, check_same_run, read_run
+from lptpipe.training.loop import TrainingSetup, find_backbone, resolve_device
+from lptpipe.training.run_dir import RUN_FILE, check_fresh_out, check_log, check_same_run, read_run
 
 # Training parameters that do not change what a run computes: not part of its identity.
 NOT_IDENTITY = ("checkpoint_every",)
@@ -87,11 +87,12 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
             raise ConfigError(f"--resume: {out} holds no training run (no run.json); start one without --resume")
         if not has_checkpoint:
             raise ConfigError(f"--resume: {out} has no checkpoint yet; start the run again without --resume")
-        ident = saved["identity"]
+        check_log(out)  # a damaged log is refused before the run changes anything
+        ident = saved["identity"]  # read_run checked that it holds every key read here
         data = Path(options.data) if options.data is not None else Path(ident["data"])
         version = options.version or ident["version"]
         split = options.split or ident["split"]
-        model_base = load_model_config(options.config) if options.config else ModelConfig.from_dict(ident["model"])
+        model_base = load_model_config(options.config) if options.config else _saved_model(out, ident)
         training_base = TrainingConfig.from_dict(saved["training"], f"{out / 'run.json'}")
         sections = {"project": dict(ident["project"]), "accumulate": {"num_scans": ident["num_scans"]}}
         init_imagenet = options.init_imagenet if options.init_imagenet is not None else ident["init_imagenet"]
@@ -131,8 +132,10 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
     training = TrainingConfig.from_dict({**params["training"], **_explicit(options)}, "training options")
     projection = ProjectionParams.from_mapping(params["project"])
     num_scans = check_num_scans(params["accumulate"]["num_scans"])
-    if init_imagenet is not None and not resume and not Path(init_imagenet).is_file():
-        raise ConfigError(f"{init_imagenet}: --init-imagenet file not found")
+    if init_imagenet is not None and not resume:
+        if not Path(init_imagenet).is_file():
+            raise ConfigError(f"{init_imagenet}: --init-imagenet file not found")
+        check_imagenet_file(Path(init_imagenet), model_config)  # before the data is read or any statistic computed
 
     if init_from is not None and not resume:
         stored, _ = read_checkpoint_config(options.init_from)
@@ -188,6 +191,31 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
         reschedule=reschedule,
     )
     return setup, resume
+
+
+def _saved_model(out: Path, identity: dict[str, Any]) -> Any:
+    from lptpipe.model.config import ModelConfig
+
+    try:
+        return ModelConfig.from_dict(identity["model"])
+    except ConfigError as e:
+        raise ConfigError(f"{out / RUN_FILE}: identity.model: {e}") from None
+
+
+def check_imagenet_file(path: Path, model_config: Any) -> None:
+    """ConfigError unless the state dict at `path` fits the backbone of `model_config` (see training.imagenet).
+
+    The network is built on the meta device: only the backbone's names, shapes and dtypes are needed.
+    """
+    import torch
+
+    from lptpipe.model.efficientlpt import build_efficientlpt
+    from lptpipe.model.normalisation import Normalisation
+    from lptpipe.training.imagenet import check_imagenet_init
+
+    with torch.random.fork_rng(devices=[]), torch.device("meta"):
+        model = build_efficientlpt(model_config, Normalisation((1.0,) * 5, (1.0,) * 5))
+    check_imagenet_init(find_backbone(model).state_dict(), path)
 
 
 def _training_identity(training: dict[str, Any]) -> dict[str, Any]:

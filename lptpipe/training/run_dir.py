@@ -3,6 +3,9 @@
 run.json pins what decides the run's numbers (data, split, model and training configs, projection,
 seed, ImageNet init). A second run into the same folder must be a --resume of the same run; anything
 else is refused, so one folder never mixes two runs' checkpoints.
+
+RUN/lptpipe.lock is flock-ed by the process training the run (RunLock), so two `lptpipe train` never
+train one folder at the same time; the kernel drops the lock when its holder dies, however it dies.
 """
 
 from __future__ import annotations
@@ -13,11 +16,16 @@ from typing import Any, TextIO
 
 from lptpipe.errors import ConfigError
 from lptpipe.pipeline.atomic import atomic_write_text
+from lptpipe.pipeline.lock import LOCK_NAME as LOCK_FILE
+from lptpipe.pipeline.lock import FolderLock
 
 RUN_FILE = "run.json"
 LOG_FILE = "log.jsonl"
 FINAL_MODEL = "model.safetensors"
 RUN_FORMAT = "lptpipe-train-run/1"
+# What every run.json's identity holds (write_run's callers put them all there); init_from only when used.
+IDENTITY_KEYS = ("data", "version", "split", "model", "training", "project", "num_scans", "init_imagenet")
+IDENTITY_TABLES = ("model", "training", "project")
 
 
 def read_run(run_dir: Path) -> dict[str, Any] | None:
@@ -30,7 +38,24 @@ def read_run(run_dir: Path) -> dict[str, Any] | None:
         raise ConfigError(f"{path}: unreadable run description ({e})") from e
     if not isinstance(run, dict) or run.get("format") != RUN_FORMAT:
         raise ConfigError(f"{path}: not a lptpipe training run (format {RUN_FORMAT} expected)")
+    _check_run_record(path, run)
     return run
+
+
+def _check_run_record(path: Path, run: dict[str, Any]) -> None:
+    """What resolve reads from run.json is there, so a hand-edited file is an error naming it, not a KeyError."""
+    identity = run.get("identity")
+    if not isinstance(identity, dict):
+        raise ConfigError(f"{path}: damaged run description: no 'identity' table (what the run is)")
+    missing = [key for key in IDENTITY_KEYS if key not in identity]
+    if missing:
+        raise ConfigError(f"{path}: damaged run description: 'identity' lacks {', '.join(missing)}")
+    not_tables = [key for key in IDENTITY_TABLES if not isinstance(identity[key], dict)]
+    if not_tables:
+        raise ConfigError(f"{path}: damaged run description: identity.{', identity.'.join(not_tables)} "
+                          f"must be a table")
+    if not isinstance(run.get("training"), dict):
+        raise ConfigError(f"{path}: damaged run description: no 'training' table (the run's training config)")
 
 
 def differences(saved: Any, current: Any, prefix: str = "") -> list[str]:
@@ -71,13 +96,52 @@ def write_run(run_dir: Path, identity: dict[str, Any], extra: dict[str, Any]) ->
 
 
 def check_fresh_out(run_dir: Path) -> None:
-    """A new run needs a new or empty folder."""
+    """A new run needs a new or empty folder (the lock file of the command starting it aside)."""
     if read_run(run_dir) is not None:
         raise ConfigError(
             f"{run_dir}: already holds a training run ({RUN_FILE}); pass --resume to continue it, or use a new --out"
         )
-    if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
+    if run_dir.exists() and (not run_dir.is_dir() or any(p.name != LOCK_FILE for p in run_dir.iterdir())):
         raise ConfigError(f"{run_dir}: exists and is not an empty folder; use a new --out")
+
+
+class RunLock(FolderLock):
+    """`with RunLock(run_dir):` holds the run folder's lock for the whole run, or raises ConfigError at once.
+
+    lptpipe.pipeline.lock.FolderLock on RUN/lptpipe.lock. A folder that does not exist is made for the lock, and
+    removed again on release if nothing else was put into it (a run refused before it wrote anything leaves no
+    trace).
+    """
+
+    def __init__(self, run_dir: Path) -> None:
+        super().__init__(run_dir)
+        self.run_dir = Path(run_dir)
+        self._made_dir = False
+
+    def locked_error(self, holder: dict[str, Any]) -> Exception:
+        return ConfigError(
+            f"{self.run_dir}: another lptpipe train is training this run (pid {holder.get('pid', 'unknown')}"
+            f" on {holder.get('host', 'unknown host')}, started {holder.get('started', 'unknown')}); wait for "
+            f"it to end, or stop it, before training this folder (lock file {self.path})"
+        )
+
+    def acquire(self) -> None:
+        if self.run_dir.exists() and not self.run_dir.is_dir():
+            raise ConfigError(f"{self.run_dir}: exists and is not a folder; use a new --out")
+        self._made_dir = not self.run_dir.exists()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        super().acquire()
+
+    def before_unlock(self) -> None:
+        # Still holding the lock: a process that opened the file meanwhile fails to lock it.
+        if not self._made_dir:
+            return
+        try:
+            if [p.name for p in self.run_dir.iterdir()] == [LOCK_FILE]:
+                self.path.unlink()
+                self.run_dir.rmdir()
+        except OSError:
+            pass  # someone else is using the folder now: it is theirs
 
 
 class TrainingLog:
@@ -92,15 +156,7 @@ class TrainingLog:
         """Keep the entries of iterations before `start_iteration`: those after the checkpoint are redone."""
         if not self.path.exists():
             return
-        kept = []
-        for line in self.path.read_text(encoding="utf-8").splitlines():
-            try:
-                entry = json.loads(line)
-            except ValueError:
-                continue  # the half-written last line of a killed run
-            iteration = entry.get("iteration") if isinstance(entry, dict) else None
-            if isinstance(iteration, int) and iteration < start_iteration:
-                kept.append(line)
+        kept = [line for line, entry in log_lines(self.path) if entry["iteration"] < start_iteration]
         atomic_write_text(self.path, "".join(f"{line}\n" for line in kept))
 
     def write(self, entry: dict[str, Any]) -> None:
@@ -111,6 +167,46 @@ class TrainingLog:
         self._file.close()
 
 
+def log_lines(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    """(line, entry) for each entry of a log.jsonl; the file is only read.
+
+    An unparsable last line is left out: a run killed while writing it leaves it half-written. Any other line
+    that is not an entry with an integer iteration is a ConfigError naming the file and the line, since
+    dropping it would lose a logged iteration without a word.
+    """
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: unreadable training log ({e})") from e
+    while lines and not lines[-1].strip():
+        lines.pop()
+    out = []
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            entry = json.loads(line)
+        except ValueError as e:
+            if number == len(lines):
+                break  # the half-written last line of a killed run
+            raise ConfigError(
+                f"{path}: line {number} of {len(lines)} is not a JSON log entry ({e}); only a half-written last "
+                f"line is dropped on --resume, so the log is left as it is: repair or remove that line"
+            ) from None
+        if not isinstance(entry, dict) or isinstance(entry.get("iteration"), bool) or not isinstance(
+            entry.get("iteration"), int
+        ):
+            raise ConfigError(f"{path}: line {number} is not a log entry with an integer iteration; the log is "
+                              f"left as it is: repair or remove that line")
+        out.append((line, entry))
+    return out
+
+
+def check_log(run_dir: Path) -> None:
+    """ConfigError if the run's log.jsonl has a damaged line other than a half-written last one."""
+    if (run_dir / LOG_FILE).exists():
+        log_lines(run_dir / LOG_FILE)
+
+
 def read_log(run_dir: Path) -> list[dict[str, Any]]:
-    path = run_dir / LOG_FILE
-    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    return [entry for _, entry in log_lines(run_dir / LOG_FILE)]
