@@ -309,14 +309,18 @@ def test_a_checkpoint_trained_on_another_projection_is_refused_before_any_work(m
     model = build_efficientlpt(load_model_config("efficientlpt-lite"), normalisation_from_images([samples[0][0]]))
     trained = {**load_stage_defaults()["project"], "height": 64, "fov_up_deg": 3.0}
     checkpoint = tmp_path / "other-projection.safetensors"
-    save_checkpoint(checkpoint, model, metadata={"projection": json.dumps(trained)})
+    data = {"version": "v1.0-trainval", "split": "train", "num_scans": 2}
+    save_checkpoint(checkpoint, model, metadata={"projection": json.dumps(trained), "data": json.dumps(data)})
     code, output = run_model(mini_root, tmp_path / "work", checkpoint)
     assert code == 2 and "the network was trained on range images this run's projection does not make" in output
-    assert "fov_up_deg 3.0 in training, 11.1683 here; height 64 in training, 128 here" in output, output
-    assert "--set project.fov_up_deg=3.0 --set project.height=64" in output and "stage run(s)" not in output
+    assert ("accumulate.num_scans 2 in training, 3 here; project.fov_up_deg 3.0 in training, 11.1683 here; "
+            "project.height 64 in training, 128 here") in output, output
+    assert ("--set accumulate.num_scans=2 --set project.fov_up_deg=3.0 --set project.height=64" in output
+            and "stage run(s)" not in output)
     assert not (tmp_path / "work").exists()
     # With the projection it was trained on, the run goes ahead.
     code, output = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--scene", SCENE, "--work",
                        tmp_path / "work", "--backend", "model", "--checkpoint", checkpoint, "--quiet",
-                       "--set", "project.height=64", "--set", "project.fov_up_deg=3.0", "--only", "accumulate")
+                       "--set", "project.height=64", "--set", "project.fov_up_deg=3.0", "--set",
+                       "accumulate.num_scans=2", "--only", "accumulate")
     assert code == 0, output

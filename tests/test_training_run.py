@@ -124,7 +124,11 @@ def test_loss_goes_down_on_a_fixed_pair_of_triplets(tmp_path, mini_root, tiny_co
     assert model.config == TINY
     assert model.normalisation.to_dict() == run["normalisation"]
     assert run["normalisation_sample"]["triplets"] == 2
-    assert read_checkpoint_metadata(outcome.final_model)["iteration"] == "16"
+    metadata = read_checkpoint_metadata(outcome.final_model)
+    assert metadata["iteration"] == "16"
+    # What inference checks a run against (lptpipe.inference.model_backend.check_checkpoint_fits).
+    assert json.loads(metadata["data"]) == {"version": "v1.0-mini", "split": "mini_train", "num_scans": 3}
+    assert json.loads(metadata["projection"]) == run["identity"]["project"]
     assert read_log(tmp_path / "run") == outcome.entries
 
 

@@ -62,15 +62,24 @@ def check_checkpoint_fits(path: str | Path | None, params: Mapping[str, Mapping[
     or field of view labels them without complaint, and badly."""
     checkpoint = resolve_checkpoint(path)
     read_checkpoint_config(checkpoint)
-    try:
-        trained = json.loads(read_checkpoint_metadata(checkpoint).get("projection") or "{}")
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"{checkpoint}: checkpoint metadata 'projection' is not valid JSON ({e})") from None
-    run = params["project"]
-    differ = [key for key in sorted(trained) if key in run and trained[key] != run[key]]
+    metadata = read_checkpoint_metadata(checkpoint)
+    trained, run = {}, {}
+    for key, section, names in (("projection", "project", None), ("data", "accumulate", ("num_scans",))):
+        try:
+            recorded = json.loads(metadata.get(key) or "{}")
+        except json.JSONDecodeError:
+            recorded = {}
+        if not isinstance(recorded, dict):  # a record of a checkpoint not made by lptpipe train: nothing to hold to
+            recorded = {}
+        # Checkpoints from before a field was recorded (num_scans) are not held to it.
+        for name in names or recorded:
+            if name in recorded and name in params[section]:
+                trained[f"{section}.{name}"] = recorded[name]
+                run[f"{section}.{name}"] = params[section][name]
+    differ = [key for key in sorted(trained) if trained[key] != run[key]]
     if differ:
         shown = "; ".join(f"{key} {trained[key]!r} in training, {run[key]!r} here" for key in differ)
-        sets = " ".join(f"--set project.{key}={trained[key]}" for key in differ)
+        sets = " ".join(f"--set {key}={trained[key]}" for key in differ)
         raise ConfigError(f"{checkpoint}: the network was trained on range images this run's projection does not "
                           f"make ({shown}): run with {sets}, or with a checkpoint trained on these")
     return checkpoint

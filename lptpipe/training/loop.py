@@ -119,7 +119,7 @@ def model_metadata(setup: TrainingSetup) -> dict[str, str]:
     return {
         "training": json.dumps(setup.training.to_dict(), sort_keys=True),
         "projection": json.dumps(setup.identity.get("project", {}), sort_keys=True),
-        "data": json.dumps({k: setup.identity.get(k) for k in ("version", "split")}, sort_keys=True),
+        "data": json.dumps({k: setup.identity.get(k) for k in ("version", "split", "num_scans")}, sort_keys=True),
     }
 
 
