@@ -140,3 +140,19 @@ def test_help_explains_every_option() -> None:
                    "--progress"):
         assert option in res.output
     assert "submission.json" in res.output
+
+
+def test_a_dataset_without_its_scans_is_scored_like_the_devkit_scores_it(mini_root, mini_reader, tmp_path) -> None:
+    # The devkit reads labels only; a copy of the dataset with the labels and tables but no scan files.
+    labels_only = tmp_path / "labels-only"
+    labels_only.mkdir()
+    for entry in mini_root.iterdir():
+        if entry.name != "samples":
+            (labels_only / entry.name).symlink_to(entry)
+    results = tmp_path / "results"
+    _write(results, mini_reader)
+    full, partial = tmp_path / "full.json", tmp_path / "partial.json"
+    for data, out in ((mini_root, full), (labels_only, partial)):
+        res = CliRunner().invoke(cli.app, _args(data, results, out))
+        assert res.exit_code == 0, res.output
+    assert json.loads(partial.read_text()) == json.loads(full.read_text())

@@ -159,8 +159,8 @@ def read_points(path: Path) -> PointCloud:
     return PointCloud(points=points, valid=valid, path=Path(path))
 
 
-def read_panoptic(path: Path, num_points: int) -> np.ndarray:
-    """A panoptic .npz: key 'data', uint16, one label per point of its scan."""
+def read_panoptic(path: Path, num_points: int | None) -> np.ndarray:
+    """A panoptic .npz: key 'data', uint16, one label per point of its scan (num_points None: length unchecked)."""
     try:
         labels = read_npz_array(path, "data")
     except MissingKeyError as e:
@@ -174,7 +174,7 @@ def read_panoptic(path: Path, num_points: int) -> np.ndarray:
         raise DatasetError(path, f"not a readable .npz file ({why})") from e
     if labels.ndim != 1:
         raise DatasetError(path, f"labels must be 1-D, got shape {labels.shape}")
-    if labels.shape[0] != num_points:
+    if num_points is not None and labels.shape[0] != num_points:
         raise DatasetError(path, f"{labels.shape[0]} labels for a scan of {num_points} points")
     if labels.dtype != np.uint16:
         if not np.issubdtype(labels.dtype, np.integer) or labels.min(initial=0) < 0 or labels.max(initial=0) > 65535:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from lptpipe.data.nuscenes import NuScenesReader
+from lptpipe.data.nuscenes import NuScenesReader, read_panoptic
 from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.evaluation.frame import FrameSegments, segment_frame
 from lptpipe.evaluation.lstq import LSTQ
@@ -148,7 +148,11 @@ def score(reader: NuScenesReader, split: str, predictions: PredictionSource, *, 
     with tqdm(total=total, unit="keyframe", desc=f"eval {split}", disable=not progress) as bar:
         for name, keyframes in scenes:
             for scan in keyframes:
-                gt = scan.load_panoptic()
+                # The devkit reads labels only: without the scan file the ground truth's length goes unchecked.
+                if scan.path.is_file() or scan.panoptic_path is None:
+                    gt = scan.load_panoptic()
+                else:
+                    gt = read_panoptic(scan.panoptic_path, None)
                 top = int(gt.max()) if gt.shape[0] else 0
                 if top // LABEL_DIVISOR >= general_to_challenge.shape[0]:
                     raise DatasetError(scan.panoptic_path,

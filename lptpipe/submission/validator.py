@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from lptpipe.data.npz import read_single_array_npz
+from lptpipe.data.npz import read_npz_array, read_single_array_npz
 from lptpipe.data.nuscenes import NuScenesReader, scan_point_count
 from lptpipe.errors import DatasetError
 from lptpipe.submission.labels import label_value_problems
@@ -60,6 +60,7 @@ class ExpectedKeyframe:
     scene: str
     index: int            # position in the scene, 0 = first keyframe
     scan_path: Path
+    panoptic_path: Path | None = None  # its ground truth, where the version has it
 
 
 def expected_keyframes(reader: NuScenesReader, split: str) -> list[ExpectedKeyframe]:
@@ -68,7 +69,7 @@ def expected_keyframes(reader: NuScenesReader, split: str) -> list[ExpectedKeyfr
     out = []
     for name in reader.whole_split_scene_names(split):
         for i, scan in enumerate(reader.scene(name).keyframes):
-            out.append(ExpectedKeyframe(scan.token, name, i, scan.path))
+            out.append(ExpectedKeyframe(scan.token, name, i, scan.path, scan.panoptic_path))
     return out
 
 
@@ -208,10 +209,24 @@ def _check_keyframe(path: Path, keyframe: ExpectedKeyframe) -> list[Problem]:
     try:
         num_points: int | None = scan_point_count(keyframe.scan_path)
     except DatasetError as e:
-        num_points = None
-        problems.append(Problem(keyframe.scan_path, f"cannot check the length of {path.name}: {e.problem}", "dataset"))
+        num_points = _ground_truth_length(keyframe)
+        if num_points is None:
+            problems.append(Problem(keyframe.scan_path, f"cannot check the length of {path.name}: {e.problem}",
+                                    "dataset"))
     problems.extend(Problem(path, message, kind) for kind, message in check_panoptic_file(path, num_points))
     return problems
+
+
+def _ground_truth_length(keyframe: ExpectedKeyframe) -> int | None:
+    """The points of a keyframe whose scan file is not there, from its panoptic ground truth (what the devkit
+    checks a submission against, without reading scans); None where that cannot be read either."""
+    if keyframe.panoptic_path is None:
+        return None
+    try:
+        labels = read_npz_array(keyframe.panoptic_path, "data")
+    except Exception:  # a damaged ground truth: the length stays unchecked, and the scan's problem is reported
+        return None
+    return int(labels.shape[0]) if labels.ndim == 1 else None
 
 
 def check_panoptic_file(path: Path, num_points: int | None) -> list[tuple[str, str]]:
