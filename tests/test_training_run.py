@@ -208,8 +208,8 @@ def test_resume_may_change_the_schedule_ahead_but_never_behind(tmp_path, mini_ro
     # Moving a step into the past, or ending where the run already is, is refused and changes nothing.
     with pytest.raises(ConfigError, match=r"lr_steps \[5\] change the learning rate of iterations already"):
         resolve(TrainOptions(out=run, resume=True, iters=10, overrides=("training.lr_steps=[5]",)))
-    with pytest.raises(ConfigError, match="has trained 6 iterations already; --iters 6 must be more"):
-        resolve(TrainOptions(out=run, resume=True, iters=6, overrides=("training.lr_steps=[8]",)))
+    with pytest.raises(ConfigError, match=r"has trained 6 iterations already; --iters 5 must be at least that"):
+        resolve(TrainOptions(out=run, resume=True, iters=5, overrides=("training.lr_steps=[8]",)))
     with pytest.raises(ConfigError, match=r"expected a list of ints"):
         resolve(TrainOptions(out=run, resume=True, iters=10, overrides=("training.lr_steps=[8, x]",)))
     assert (run / "run.json").read_text() == before
@@ -238,6 +238,29 @@ def test_resume_may_change_the_schedule_ahead_but_never_behind(tmp_path, mini_ro
     # A later --resume with nothing given keeps the new schedule: the run is finished.
     setup, _ = resolve(TrainOptions(out=run, resume=True, progress=False), messages.append)
     assert setup.training.iterations == 10 and setup.reschedule is None
+
+
+def test_a_run_cut_short_ends_at_its_checkpoint(tmp_path, mini_root, tiny_config, monkeypatch):
+    run = tmp_path / "run"
+    setup, _ = resolve(options(run, mini_root, tiny_config, iters=10, checkpoint_every=3))
+    clip, steps = torch.nn.utils.clip_grad_norm_, []
+
+    def interrupted_at_iteration_7(*args, **kwargs):
+        steps.append(1)
+        if len(steps) == 8:
+            raise KeyboardInterrupt
+        return clip(*args, **kwargs)
+
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", interrupted_at_iteration_7)
+    with pytest.raises(KeyboardInterrupt):  # the checkpoint of iteration 6 stands
+        run_training(setup, resume=False)
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", clip)
+    assert not (run / "model.safetensors").exists()
+    setup, resume = resolve(TrainOptions(out=run, resume=True, iters=6, threads=1, progress=False))
+    outcome = run_training(setup, resume=resume)
+    assert read_checkpoint_metadata(outcome.final_model)["iteration"] == "6"
+    assert read_run(run)["schedule_changes"][-1]["to"]["iterations"] == 6
+    assert [e["iteration"] for e in read_log(run)] == list(range(6))
 
 
 def test_background_workers_give_the_same_batches_and_losses(tmp_path, mini_root, tiny_config):

@@ -172,6 +172,7 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
             setup.echo(f"{out}: the run already finished its {training.iterations} iterations; nothing to do")
             final = out / FINAL_MODEL
             if not final.is_file():  # killed between its last checkpoint and the final model: as a finish writes it
+                TrainingLog(out, start).close()  # iterations logged after the checkpoint are not in the model
                 _save_final(final, model, {**model_metadata(setup), "iteration": str(start)})
             return TrainingOutcome(start_iteration=start, iterations=training.iterations, final_model=final)
         setup.echo(f"resuming {out} at iteration {start} of {training.iterations} (lr {schedule.lr(start):.6g})")

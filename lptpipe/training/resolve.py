@@ -242,10 +242,10 @@ def check_reschedule(out: Path, saved: TrainingConfig, now: TrainingConfig) -> d
     if folder is None:
         raise ConfigError(f"--resume: {out} has no checkpoint yet; start the run again without --resume")
     done = int(ckpt.read_training_state(folder)["iteration"])
-    if now.iterations <= done:
+    if now.iterations < done:
         raise ConfigError(
-            f"{out}: the run has trained {done} iterations already; --iters {now.iterations} must be more than "
-            f"that to change its schedule"
+            f"{out}: the run has trained {done} iterations already; --iters {now.iterations} must be at least "
+            f"that (--iters {done} ends the run at its checkpoint)"
         )
     past_old = [s for s in saved.lr_steps if s < done]
     past_new = [s for s in now.lr_steps if s < done]
