@@ -247,6 +247,12 @@ def test_submit_and_eval_refuse_stale_labels_until_resume(oracle_run, mini_root,
     assert file_bytes(results) != submitted
 
 
+def test_submit_names_every_bad_argument_at_once(oracle_run, tmp_path):
+    code, out = cli("submit", "--work", oracle_run, "--split", "mini_val", "--out", tmp_path / "r", "--task",
+                    "tracking-lidar", "--meta", "use_lidar=maybe")
+    assert code == 2 and "task must be one of" in out and "use_lidar" in out and not (tmp_path / "r").exists(), out
+
+
 def test_a_submit_that_fails_leaves_the_earlier_submission_as_it_was(oracle_run, tmp_path, monkeypatch):
     from lptpipe.submission.writer import SubmissionWriter, encode_npz
 

@@ -53,8 +53,14 @@ def submit(
         write_submission,
     )
 
-    check_task(task)
-    flags = parse_meta_overrides(meta or [])
+    errors, flags = [], {}
+    for check in (lambda: check_task(task), lambda: flags.update(parse_meta_overrides(meta or []))):
+        try:
+            check()
+        except ConfigError as e:  # every bad argument at once, not one per attempt
+            errors.append(str(e))
+    if errors:
+        raise ConfigError("; ".join(errors))
     settings = load_settings(work)
     reader = NuScenesReader(settings.dataroot, settings.version)
     scenes = reader.whole_split_scene_names(split)
