@@ -6,6 +6,7 @@ so that `resume`, `status`, `submit` and `eval --work` need nothing but the work
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -146,7 +147,7 @@ def settings_change(old: RunSettings, new: RunSettings) -> str:
         for key in sorted(set(before.get(section, {})) | set(after.get(section, {})))
         if before.get(section, {}).get(key) != after.get(section, {}).get(key)
     ]
-    if old.checkpoint != new.checkpoint:
+    if old.checkpoint != new.checkpoint and "model" in (before["infer"]["backend"], after["infer"]["backend"]):
         shipped = "the shipped model"
         changes.append(f"checkpoint: {old.checkpoint or shipped} -> {new.checkpoint or shipped}")
     return ", ".join(changes)
@@ -165,9 +166,11 @@ def check_scene_names(reader: NuScenesReader, scenes: Sequence[str]) -> None:
 def unfinished_scenes(work_dir: Path, scenes: Sequence[str], settings: RunSettings | None = None) -> dict[str, str]:
     """Scenes whose labels are not those a run with the recorded settings would give now, each with why.
 
-    A scene's labels count only where every stage is done and current: the check of `lptpipe status` (each
-    fingerprint against the recorded settings, the code and the raw inputs' content), since stitch's file can
-    be done and still hold labels of an earlier parameter (after `--only backproject`, say) or of changed inputs.
+    A scene's labels count only where its final stage is done and current: `lptpipe status`'s check of that
+    stage, whose fingerprint chains those of every stage before it with the recorded settings, the code and the
+    raw inputs' content. stitch's file can be done and still hold labels of an earlier parameter (after `--only
+    backproject`, say) or of changed scans. The intermediates themselves are not needed (a user may have deleted
+    them to free disk); the raw inputs are, to be hashed.
     """
     from lptpipe.pipeline.status import CELL_DONE, work_status
     from stages import STAGES
@@ -176,11 +179,9 @@ def unfinished_scenes(work_dir: Path, scenes: Sequence[str], settings: RunSettin
     table = work_status(work_dir, scenes, STAGES, settings.params(), pipeline_resources(settings))
     out = {}
     for scene in scenes:
-        not_done = [(stage, table.cell(scene, stage)) for stage in table.stages]
-        not_done = [(stage, cell) for stage, cell in not_done if cell.state != CELL_DONE]
-        if not_done:
-            stage, cell = not_done[0]
-            out[scene] = f"{stage} {cell.state}" + (f" ({cell.detail})" if cell.detail else "")
+        cell = table.cell(scene, FINAL_STAGE)
+        if cell.state != CELL_DONE:
+            out[scene] = f"{FINAL_STAGE} {cell.state}" + (f" ({cell.detail})" if cell.detail else "")
     return out
 
 
@@ -325,15 +326,23 @@ def write_submission(
     import dataclasses
     import os
     import shutil
+    import socket
 
     from lptpipe.pipeline.lock import pid_alive
     from lptpipe.submission.layout import npz_dir, submission_json_path
     from lptpipe.submission.validator import validate_submission
-    from lptpipe.submission.writer import SubmissionWriter, foreign_entries, install_split
+    from lptpipe.submission.writer import SubmissionWriter, foreign_entries, install_split, roll_back_install
 
     results_dir = Path(results_dir)
     if results_dir.exists() and not results_dir.is_dir():
         raise ConfigError(f"--out {results_dir} is a file, not a folder")
+    host = socket.gethostname().replace("/", "_")
+    prefix = f"{_STAGING_PREFIX}{split}-{host}-"
+    for leftover in sorted(results_dir.glob(f"{prefix}*")) if results_dir.is_dir() else ():
+        pid = leftover.name[len(prefix):]
+        if pid.isdigit() and not pid_alive(int(pid)):  # a submit on this host that was killed
+            roll_back_install(leftover, results_dir, split)
+            shutil.rmtree(leftover, ignore_errors=True)
     foreign = foreign_entries(results_dir, split)
     if foreign:
         shown = ", ".join(str(p) for p in foreign[:5]) + (", ..." if len(foreign) > 5 else "")
@@ -342,27 +351,30 @@ def write_submission(
             f"{submission_json_path(results_dir, split).parent} whole, and they hold what no submission writes: "
             f"{shown}; move it away or give another --out"
         )
+    made = not results_dir.exists()
     results_dir.mkdir(parents=True, exist_ok=True)
-    for leftover in results_dir.glob(f"{_STAGING_PREFIX}{split}-*"):
-        pid = leftover.name.rsplit("-", 1)[-1]
-        if not (pid.isdigit() and pid_alive(int(pid))):  # a submit that was killed
-            shutil.rmtree(leftover, ignore_errors=True)
-    staging = results_dir / f"{_STAGING_PREFIX}{split}-{os.getpid()}"
+    staging = results_dir / f"{prefix}{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)
+    installed = False
     try:
         writer = SubmissionWriter(staging, split, task, flags)
         for name in scenes:
             for token, labels in iter_scene_labels(work_dir, reader, name):
                 writer.add(token, labels)
-        written = writer.finish()
+        written = dataclasses.replace(writer.finish(), npz_dir=npz_dir(results_dir, split),
+                                      submission_json=submission_json_path(results_dir, split))
         problems = validate_submission(staging, reader, split, task=task)
         if problems:
             moved = [dataclasses.replace(p, path=results_dir / p.path.relative_to(staging))
                      if p.path.is_relative_to(staging) else p for p in problems]
-            return dataclasses.replace(written, npz_dir=npz_dir(results_dir, split)), moved
+            return written, moved
         stale = install_split(staging, results_dir, split)
+        installed = True
     finally:
+        if not installed:
+            roll_back_install(staging, results_dir, split)  # interrupted while moving in: the earlier one back
         shutil.rmtree(staging, ignore_errors=True)
-    installed = dataclasses.replace(written, npz_dir=npz_dir(results_dir, split),
-                                    submission_json=submission_json_path(results_dir, split), stale=stale)
-    return installed, []
+        if made and not installed:
+            with contextlib.suppress(OSError):
+                results_dir.rmdir()  # made for this submission, which is not there: "as it was" is no folder
+    return dataclasses.replace(written, stale=stale), []

@@ -216,16 +216,4 @@ def run(ctx: StageContext) -> None:
 
 # Version 2: the range-guided convs normalise their offsets per image in evaluation mode; with batch_size > 1
 # or flip_test, version 1 gave other labels.
-# What the oracle reads; the network's settings (device, batch, autocast, fusion, gate, flip test) do not change its
-# output. The network's fingerprint keeps the whole section, as its outputs were fingerprinted before.
-ORACLE_PARAMS = ("backend", "seed", "oracle_input_size")
-
-
-def output_params(params: Mapping[str, Any]) -> Mapping[str, Any]:
-    if backend_name(params) == "oracle":
-        return {key: params[key] for key in ORACLE_PARAMS}
-    return params
-
-
-STAGE = Stage("infer", "2", run, upstream=("accumulate", "project"), params="infer", inputs=inputs,
-              check=check_params, output_params=output_params)
+STAGE = Stage("infer", "2", run, upstream=("accumulate", "project"), params="infer", inputs=inputs, check=check_params)

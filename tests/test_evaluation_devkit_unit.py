@@ -372,3 +372,32 @@ def test_scores_read_between_adds_count_every_frame_added() -> None:
             growing.add(name, segment_frame(pred, gt, G2C))
         assert growing.result() == ours_result(scenes[: i + 1], "tracking", 15)
         assert growing.tq_by_class() == ours_evaluator(scenes[: i + 1], "tracking", 15).tq_by_class()
+
+
+def test_tracks_first_matched_to_void_add_in_the_devkit_order() -> None:
+    """The devkit files a ground truth matched (IoU > 0.5) to the void segment among the matched tracks of the frame
+    where it first appears; the order of TQ's sum follows, and with it the last bit of TQ and PAT."""
+    car, road = 17, 24  # general classes: vehicle.car -> car (4), flat.driveable_surface -> 11
+    assert G2C[car] == 4 and G2C[road] == 11
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        scenes = []
+        for s in range(2):
+            frames = []
+            for t in range(8):
+                void_k = 10 if t == 0 else (int(rng.integers(1, 11)) if rng.random() < 0.5 else -1)
+                gt_parts, pred_parts = [(road * 1000, 2000)], [(11000, 2000)]
+                for k in range(1, 11):
+                    size = int(rng.integers(20, 60))
+                    gt_parts.append((car * 1000 + k, size))
+                    if k == void_k:
+                        pred_parts.append((0, size))  # the void segment covers this car
+                    elif rng.random() < 0.2 or (t == 0 and rng.random() < 0.5):
+                        pred_parts.append((11000, size))  # lost in the road
+                    else:
+                        pred_parts.append((4000 + k + 100 * int(rng.integers(0, 4)), size))
+                gt, pred = (np.repeat([lab for lab, _ in parts], [n for _, n in parts]).astype(np.uint16)
+                            for parts in (gt_parts, pred_parts))
+                frames.append((pred, gt))
+            scenes.append((f"scene-v{s}", frames))
+        assert_same_as_devkit(ours_result(scenes, "tracking", 15), devkit_result(scenes, "tracking", 15))

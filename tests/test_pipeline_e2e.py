@@ -6,6 +6,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -153,14 +154,6 @@ def test_second_run_skips_everything_and_a_parameter_reruns_only_downstream(orac
     # Back to the defaults: the same three stages rerun, and the labels come back byte for byte.
     code, out = run_val(mini_root, oracle_run)
     assert code == 0 and "6 stage run(s), 6 up to date" in out, out
-    # The network's settings do not change what the oracle writes: nothing reruns; its own seed does.
-    network = ("infer.range_gate=0.5", "infer.batch_size=4", "infer.fusion_overlap_thresh=0.3", "infer.flip_test=true")
-    code, out = run_val(mini_root, oracle_run, *(a for item in network for a in ("--set", item)))
-    assert code == 0 and "0 stage run(s), 12 up to date" in out, out
-    assert rerun_stages(mini_root, oracle_run, "8 stage run(s), 4 up to date", "--set", "infer.seed=1") == {
-        ("infer", "backproject", "segregate", "stitch")}
-    code, out = run_val(mini_root, oracle_run)
-    assert code == 0 and "8 stage run(s), 4 up to date" in out, out
 
 
 def test_the_oracle_at_the_lite_input_size_reruns_infer_on_and_scores_below_the_native_oracle(
@@ -236,15 +229,22 @@ def test_submit_and_eval_refuse_stale_labels_until_resume(oracle_run, mini_root,
     assert code == 0, out
     code, out = cli("submit", "--work", work, "--split", "mini_val", "--out", results)
     assert code == 2 and "2 scene(s) of mini_val have not finished" in out, out
-    assert "segregate stale" in out and "upstream backproject changed" in out and "lptpipe resume" in out
+    assert "stitch stale" in out and "upstream segregate changed" in out and "lptpipe resume" in out
     assert file_bytes(results) == submitted
     code, out = cli("eval", "--work", work, "--split", "mini_val", "--out", tmp_path / "m.json", "--no-progress")
-    assert code == 2 and "segregate stale" in out and not (tmp_path / "m.json").exists(), out
+    assert code == 2 and "stitch stale" in out and not (tmp_path / "m.json").exists(), out
     code, out = cli("resume", "--work", work, "--quiet")
     assert code == 0 and "4 stage run(s), 8 up to date" in out, out
     code, out = cli("submit", "--work", work, "--split", "mini_val", "--out", results)
     assert code == 0 and "submission written and valid" in out, out
     assert file_bytes(results) != submitted
+    # The intermediates may go to free disk: stitch's fingerprint still says its labels are current.
+    resubmitted = file_bytes(results)
+    for scene in VAL:
+        for stage in ("accumulate", "project", "infer"):
+            (work / scene / f"{stage}.parquet").unlink()
+    code, out = cli("submit", "--work", work, "--split", "mini_val", "--out", results)
+    assert code == 0 and file_bytes(results) == resubmitted, out
 
 
 def test_submit_names_every_bad_argument_at_once(oracle_run, tmp_path):
@@ -288,8 +288,34 @@ def test_a_submit_that_fails_leaves_the_earlier_submission_as_it_was(oracle_run,
     assert code == 2 and "NOTES.txt" in out and "move it away" in out, out
     assert file_bytes(results) == {**submitted, "panoptic/mini_val/NOTES.txt": b"mine"}
     notes.unlink()
+    # Interrupted while the new folders move in: the earlier submission is put back whole.
+    import lptpipe.submission.writer as writer
+
+    replace, moves = os.replace, []
+
+    def replace_until_interrupted(src, dst):
+        if ".replaced" in str(dst) or Path(dst) in (results / "panoptic" / "mini_val", results / "mini_val"):
+            moves.append(dst)
+            if len(moves) == 3:  # the earlier keyframe folder is out, the new one in, the earlier meta folder not
+                raise OSError(5, "Input/output error")
+        replace(src, dst)
+
+    monkeypatch.setattr(writer.os, "replace", replace_until_interrupted)
+    with pytest.raises(OSError, match="Input/output error"):
+        cli(*submit)
+    monkeypatch.setattr(writer.os, "replace", replace)
+    assert file_bytes(results) == submitted and sorted(p.name for p in results.iterdir()) == ["mini_val", "panoptic"]
+    # Killed (SIGKILL) with the earlier keyframe folder moved out: the next submit puts it back first, even one that
+    # then stops (here at a file it would not replace).
+    killed = results / f".lptpipe-submit-mini_val-{socket.gethostname()}-99999999"
+    (killed / ".replaced").mkdir(parents=True)
+    os.replace(results / "panoptic" / "mini_val", killed / ".replaced" / "0")
+    (results / "mini_val" / "NOTES.txt").write_text("mine")
+    assert cli(*submit)[0] == 2
+    (results / "mini_val" / "NOTES.txt").unlink()
+    assert file_bytes(results) == submitted and sorted(p.name for p in results.iterdir()) == ["mini_val", "panoptic"]
     # What a killed submit leaves (a staging folder, a temporary file) goes with the next one.
-    (results / ".lptpipe-submit-mini_val-99999999" / "panoptic").mkdir(parents=True)
+    (killed / "panoptic").mkdir(parents=True)
     (results / "panoptic" / "mini_val" / f".{old.name}.tmp4242").write_bytes(b"half")
     code, out = cli(*submit)
     assert code == 0 and "removed 1 file(s) of an earlier submission" in out, out

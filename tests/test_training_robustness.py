@@ -89,17 +89,15 @@ def test_a_second_train_on_a_locked_run_fails_at_once_naming_the_holder(run, min
     assert (run / "model.safetensors").is_file()
 
 
-def test_a_refused_new_run_leaves_no_folder_and_a_stale_lock_file_is_no_run(tmp_path, mini_root, tiny_config):
+def test_a_refused_new_run_leaves_only_its_lock_file_which_is_no_run(tmp_path, mini_root, tiny_config):
     new = tmp_path / "new"
     code, output = cli("train", "--out", new, "--data", mini_root, "--version", "v1.0-mini", "--split", "test",
                        "--config", tiny_config)
     assert code == 2 and "split 'test' has no panoptic ground truth" in output, output
-    assert not new.exists()  # the folder made for the lock went with it
+    assert [p.name for p in new.iterdir()] == [LOCK_FILE]
     code, output = cli(*resume_args(tmp_path / "nowhere"))
     assert code == 2 and "holds no training run" in output
-    assert not (tmp_path / "nowhere").exists()
     # A run killed before it wrote anything leaves only its lock file: the folder is still a fresh one.
-    new.mkdir()
     (new / LOCK_FILE).write_text(json.dumps({"pid": 999999, "host": "elsewhere", "started": "then"}))
     setup, resume = resolve(options(new, mini_root, tiny_config, iters=1))
     assert not resume and setup.out == new

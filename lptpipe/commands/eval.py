@@ -102,12 +102,13 @@ def eval_command(
         not_run = [s for s in scenes if s not in settings.scenes]
         if not_run:
             raise ConfigError(f"{work}: {len(not_run)} scene(s) of {split} were never run here: {', '.join(not_run)}")
+        scored_task = task or "tracking"
+        out = out if out is not None else Path(work) / f"metrics-{split}-{scored_task}.json"
+        check_output_path(out)
         predictions = WorkDirPredictions(work, reader, scenes)
         future = future_data_problem(work, scenes)
         if future:
             typer.echo(f"note: offline figures. {future}", err=True)
-        scored_task = task or "tracking"
-        out = out if out is not None else Path(work) / f"metrics-{split}-{scored_task}.json"
         source = str(work)
 
     check_output_path(out)

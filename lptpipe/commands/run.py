@@ -118,6 +118,8 @@ def check_only_inputs(work: Path, settings: RunSettings, scenes: list[str], only
 
     graph = StageGraph(STAGES)
     needed = [name for name in graph.names if only_stage in graph.downstream_of(name) and name != only_stage]
+    if not needed:
+        return
     table = work_status(work, scenes, STAGES, settings.params(), pipeline_resources(settings))
     blocked = []
     for scene in scenes:

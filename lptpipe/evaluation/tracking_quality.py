@@ -24,6 +24,7 @@ negative FPA, which raises its AQ above (TPA / L)^2.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,6 +89,7 @@ class TrackingQuality:
         self._match: list[np.ndarray] = []         # matched pred label, or VOID
         self._pred_key: list[np.ndarray] = []      # scene * 2**15 + pred label, one per frame where it is big
         self._frame: list[np.ndarray] = []         # the position of the frame among those added, per (track, frame)
+        self._hit: list[np.ndarray] = []           # per (track, frame): matched with IoU > 0.5, to void too
         self._table: _Tracks | None = None          # the track table of the frames added so far, once built
 
     def add(self, scene: str, frame: FrameSegments) -> None:
@@ -97,11 +99,14 @@ class TrackingQuality:
         hit = big_gt[frame.pair_gt] & (frame.pair_iou32 > MATCH_IOU)
         # IoU > 0.5 leaves at most one matching prediction per ground truth.
         match[frame.pair_gt[hit]] = frame.pred_label[frame.pair_pred[hit]]
+        any_hit = np.zeros(frame.gt_label.shape[0], dtype=bool)
+        any_hit[frame.pair_gt[hit]] = True
         self._track_key.append(s * _KEY + frame.gt_label[big_gt])
         self._track_class.append(frame.gt_class[big_gt])
         self._match.append(match[big_gt])
         self._pred_key.append(s * _KEY + frame.pred_label[frame.pred_area > self.min_points])
         self._frame.append(np.full(int(big_gt.sum()), len(self._frame), dtype=np.int64))
+        self._hit.append(any_hit[big_gt])
         self._table = None
 
     def compute(self) -> float:
@@ -120,7 +125,8 @@ class TrackingQuality:
             return None, {}
         every = np.ones(tracks.cls.shape[0], dtype=bool)
         classes = {int(c): _summary(tracks, tracks.cls == c) for c in np.unique(tracks.cls)}
-        return _summary(tracks, every), classes
+        # All tracks' TQ to the last bit as compute() gives it (the metrics file's), not np.mean's.
+        return dataclasses.replace(_summary(tracks, every), tq=self.compute()), classes
 
     def _tracks(self) -> _Tracks | None:
         """The track table, built once per set of frames (compute and breakdown both read it)."""
@@ -139,6 +145,7 @@ class TrackingQuality:
         tracks, first, track, length = np.unique(keys, return_index=True, return_inverse=True, return_counts=True)
         cls = np.concatenate(self._track_class)[order][first]
         first_frame = np.concatenate(self._frame)[order][first]
+        hit_first = np.concatenate(self._hit)[order][first]
 
         matched = match != VOID
         identity = _identity(track, length, (match[1:] != match[:-1]) | ~matched[:-1])
@@ -160,19 +167,53 @@ class TrackingQuality:
             fpa = np.zeros_like(tpa)
         l_pair = length[pair_track]
         aq_terms = tpa.astype(np.float64) ** 2 / (l_pair + fpa).astype(np.float64)
-        aq_sum = np.bincount(pair_track, weights=aq_terms, minlength=tracks.shape[0])
-        # bincount adds a track's terms one by one; np.sum, as the devkit sums them, does so only below 8 terms.
-        for t in np.flatnonzero(np.bincount(pair_track, minlength=tracks.shape[0]) >= 8):
-            aq_sum[t] = np.sum(aq_terms[pair_track == t])
+        # pair_track is sorted, so each track's terms are one slice; the devkit adds them with np.sum.
+        bounds = np.searchsorted(pair_track, np.arange(tracks.shape[0] + 1))
+        aq_sum = numpy_slice_sums(aq_terms, bounds)
         association = aq_sum / length
         association_perfect = (matched_frames / length) ** 2
         # The devkit's order: scene, class, then the order the tracks entered its per-class dict, the frame where
-        # each is first large enough and, within a frame, those matched there (ascending label) before the others.
-        devkit_order = np.lexsort((tracks % _KEY, ~matched[first], first_frame, cls, tracks // _KEY))
+        # each is first large enough and, within a frame, those matched there (ascending label; a match to void
+        # counts, as the devkit files it in its matched loop) before the others.
+        devkit_order = np.lexsort((tracks % _KEY, ~hit_first, first_frame, cls, tracks // _KEY))
         return _Tracks(cls=cls, length=length, matched=matched_frames,
                        score=np.sqrt(association * identity),
                        score_perfect_association=np.sqrt(association_perfect * identity_perfect),
                        devkit_order=devkit_order)
+
+
+# numpy's float64 add.reduce: a plain loop below 8 terms; 8 interleaved partial sums up to its block of 128 terms,
+# combined pairwise; halves (each a multiple of 8 long) above that.
+_UNROLL, _BLOCK = 8, 128
+
+
+def numpy_slice_sums(values: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """np.sum(values[bounds[i]:bounds[i + 1]]) for every i, to the last bit, without a Python loop over slices
+    (a tracker that never associates gives every track a label per frame: tens of thousands of slices)."""
+    starts, lengths = bounds[:-1], np.diff(bounds)
+    out = np.zeros(lengths.shape[0])
+    short = lengths < _UNROLL
+    for k in range(_UNROLL - 1):  # 0 + a0 + a1 + ...: the loop numpy runs below 8 terms (0 + a0 is exact)
+        take = short & (lengths > k)
+        out[take] += values[starts[take] + k]
+    blocked = np.flatnonzero((lengths >= _UNROLL) & (lengths <= _BLOCK))
+    if blocked.shape[0]:
+        first, n = starts[blocked], lengths[blocked]
+        partial = values[first[:, None] + np.arange(_UNROLL)]       # r[j] = a[j]
+        rounds = n // _UNROLL
+        for k in range(1, int(rounds.max())):                      # r[j] += a[8k + j], round after round
+            more = rounds > k
+            partial[more] += values[first[more, None] + _UNROLL * k + np.arange(_UNROLL)]
+        r = partial
+        total = ((r[:, 0] + r[:, 1]) + (r[:, 2] + r[:, 3])) + ((r[:, 4] + r[:, 5]) + (r[:, 6] + r[:, 7]))
+        done = rounds * _UNROLL
+        for k in range(_UNROLL - 1):                               # the remainder, one by one
+            take = n > done + k
+            total[take] += values[first[take] + done[take] + k]
+        out[blocked] = total
+    for i in np.flatnonzero(lengths > _BLOCK):  # more than 128 matched labels for one track: rare
+        out[i] = np.sum(values[bounds[i]:bounds[i + 1]])
+    return out
 
 
 def pat(pq: float, tq: float) -> float:

@@ -33,9 +33,8 @@ def _read_holder(path: Path) -> dict[str, Any] | None:
 
 
 class FolderLock:
-    """`with FolderLock(folder):` holds <folder>/lptpipe.lock or raises locked_error(holder) at once.
-
-    Subclasses say what is locked in locked_error, and may act in before_unlock while still holding it."""
+    """`with FolderLock(folder):` holds <folder>/lptpipe.lock or raises locked_error(holder) at once; subclasses
+    say in locked_error what is locked."""
 
     def __init__(self, folder: Path) -> None:
         self.path = Path(folder) / LOCK_NAME
@@ -44,9 +43,6 @@ class FolderLock:
     def locked_error(self, holder: dict[str, Any]) -> Exception:
         return LptpipeError(f"{self.path.parent} is in use by another lptpipe process (pid {holder.get('pid')}); "
                             f"lock file {self.path}")
-
-    def before_unlock(self) -> None:
-        """Called on release with the lock file emptied and the lock still held."""
 
     def acquire(self) -> None:
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -65,7 +61,6 @@ class FolderLock:
             return
         try:
             os.ftruncate(self._fd, 0)
-            self.before_unlock()
             fcntl.flock(self._fd, fcntl.LOCK_UN)
         finally:
             os.close(self._fd)

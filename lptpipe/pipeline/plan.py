@@ -108,7 +108,6 @@ def plan_scene(
             tb = None if isinstance(e, LptpipeError) else traceback.format_exc()
             plans[stage.name] = StagePlan(stage.name, None, own, upstream, error=describe_error(e), traceback=tb)
             continue
-        fingerprinted = dict(stage.output_params(own)) if stage.output_params is not None else own
-        fingerprint = stage_fingerprint(stage.name, stage.version, fingerprinted, upstream, digest)
+        fingerprint = stage_fingerprint(stage.name, stage.version, own, upstream, digest)
         plans[stage.name] = StagePlan(stage.name, fingerprint, own, upstream, digest, listed)
     return ScenePlan(scene, tuple(plans[s.name] for s in graph.stages))

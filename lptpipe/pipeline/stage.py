@@ -33,8 +33,6 @@ InputsFn = Callable[[str, Mapping[str, Any], Any], Iterable[str | os.PathLike[st
 
 # check(params) raises ConfigError for a value the stage cannot run with.
 CheckFn = Callable[[Mapping[str, Any]], None]
-# The parameters that can change what a stage writes, out of its section (the rest enter no fingerprint).
-OutputParamsFn = Callable[[Mapping[str, Any]], Mapping[str, Any]]
 
 
 @dataclass
@@ -82,9 +80,7 @@ class Stage:
     the stage reads (None: no parameters). inputs: lists the raw files that enter the fingerprint by
     content (scans, tables, checkpoint); None: the stage reads only its upstream outputs. check: tests
     the stage's parameters before any scene runs, so that a value out of range stops the command at
-    once rather than failing every scene after the stages before it have run. output_params: the part of
-    its parameters its output depends on, which alone enters its fingerprint (None: all of them), so that
-    a setting of another mode of the stage does not rerun it.
+    once rather than failing every scene after the stages before it have run.
     """
 
     name: str
@@ -94,7 +90,6 @@ class Stage:
     params: str | None = None
     inputs: InputsFn | None = None
     check: CheckFn | None = None
-    output_params: OutputParamsFn | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not STAGE_NAME.match(self.name):
@@ -105,8 +100,6 @@ class Stage:
             raise ConfigError(f"stage {self.name!r}: run must be a function taking a StageContext")
         if self.inputs is not None and not callable(self.inputs):
             raise ConfigError(f"stage {self.name!r}: inputs must be a function (scene, params, resources)")
-        if self.output_params is not None and not callable(self.output_params):
-            raise ConfigError(f"stage {self.name!r}: output_params must be a function taking the stage's parameters")
         if self.check is not None and not callable(self.check):
             raise ConfigError(f"stage {self.name!r}: check must be a function taking the stage's parameters")
         if isinstance(self.upstream, str):

@@ -165,21 +165,44 @@ def foreign_entries(results_dir: Path, split: str) -> list[Path]:
     return found
 
 
+_REPLACED = ".replaced"  # in a staging folder: the earlier submission's folders while the new ones move in
+_INSTALLED = ".installed"  # in a staging folder: both moved in; what is left is to delete the earlier ones
+
+
+def _split_folders(results_dir: Path, split: str) -> tuple[Path, Path]:
+    return npz_dir(results_dir, split), submission_json_path(results_dir, split).parent
+
+
 def install_split(staging: Path, results_dir: Path, split: str) -> tuple[Path, ...]:
     """Move a split's submission, written whole under `staging` (a results folder on the same file system),
     into results_dir, replacing an earlier one of the split; returns the earlier one's keyframe files that
-    the new one does not have (now removed). Each folder moves by one rename, so a reader of results_dir sees
-    the earlier files or the new ones, never a mix of keyframes."""
+    the new one does not have (now removed). Each folder moves by renames, the earlier one into staging first;
+    a run killed before both are in leaves staging to roll_back_install."""
     new_names = {p.name for p in npz_dir(staging, split).glob(f"*{NPZ_SUFFIX}")}
     old_files = sorted(npz_dir(results_dir, split).glob(f"*{NPZ_SUFFIX}"))
-    replaced = staging / ".replaced"
+    replaced = staging / _REPLACED
     replaced.mkdir()
-    for i, (new, dest) in enumerate(((npz_dir(staging, split), npz_dir(results_dir, split)),
-                                     (submission_json_path(staging, split).parent,
-                                      submission_json_path(results_dir, split).parent))):
+    for i, (new, dest) in enumerate(zip(_split_folders(staging, split), _split_folders(results_dir, split),
+                                        strict=True)):
         if dest.exists():
             os.replace(dest, replaced / str(i))
         dest.parent.mkdir(parents=True, exist_ok=True)
         os.replace(new, dest)
+    (staging / _INSTALLED).touch()
     shutil.rmtree(replaced)
     return tuple(npz_dir(results_dir, split) / p.name for p in old_files if p.name not in new_names)
+
+
+def roll_back_install(staging: Path, results_dir: Path, split: str) -> None:
+    """Undo what a killed install_split did with `staging`: the earlier submission goes back in place (unless the
+    new one was in whole), so a kill leaves the earlier submission or the new one, never a mix or neither."""
+    replaced = staging / _REPLACED
+    if (staging / _INSTALLED).exists() or not replaced.is_dir():
+        return
+    for i, dest in enumerate(_split_folders(results_dir, split)):
+        old = replaced / str(i)
+        if not old.exists():
+            continue
+        if dest.exists():  # the new folder had moved in: it goes back to staging, deleted with it
+            os.replace(dest, staging / f".discarded-{i}")
+        os.replace(old, dest)

@@ -108,15 +108,14 @@ def check_fresh_out(run_dir: Path) -> None:
 class RunLock(FolderLock):
     """`with RunLock(run_dir):` holds the run folder's lock for the whole run, or raises ConfigError at once.
 
-    lptpipe.pipeline.lock.FolderLock on RUN/lptpipe.lock. A folder that does not exist is made for the lock, and
-    removed again on release if nothing else was put into it (a run refused before it wrote anything leaves no
-    trace).
+    lptpipe.pipeline.lock.FolderLock on RUN/lptpipe.lock; a folder that does not exist is made for it. The lock
+    file stays when the run ends, as SceneLock's does (removing it, or the folder, would let two processes lock
+    two different files), and check_fresh_out takes a folder holding only it for a new one.
     """
 
     def __init__(self, run_dir: Path) -> None:
         super().__init__(run_dir)
         self.run_dir = Path(run_dir)
-        self._made_dir = False
 
     def locked_error(self, holder: dict[str, Any]) -> Exception:
         return ConfigError(
@@ -128,20 +127,8 @@ class RunLock(FolderLock):
     def acquire(self) -> None:
         if self.run_dir.exists() and not self.run_dir.is_dir():
             raise ConfigError(f"{self.run_dir}: exists and is not a folder; use a new --out")
-        self._made_dir = not self.run_dir.exists()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         super().acquire()
-
-    def before_unlock(self) -> None:
-        # Still holding the lock: a process that opened the file meanwhile fails to lock it.
-        if not self._made_dir:
-            return
-        try:
-            if [p.name for p in self.run_dir.iterdir()] == [LOCK_FILE]:
-                self.path.unlink()
-                self.run_dir.rmdir()
-        except OSError:
-            pass  # someone else is using the folder now: it is theirs
 
 
 class TrainingLog:
