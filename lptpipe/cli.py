@@ -66,10 +66,19 @@ def main() -> None:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
         sys.exit(2)
     except KeyboardInterrupt:
-        # Every output is renamed into place when complete, so what finished is kept and nothing is half written.
-        typer.secho("interrupted: what had finished is kept; `lptpipe resume --work W` continues a run, "
-                    "`lptpipe train ... --resume` a training", fg=typer.colors.RED, err=True)
+        _say_interrupted()
         sys.exit(130)
+    except SystemExit as e:
+        # typer turns Ctrl-C into a silent exit 130 (an Exit raised from the KeyboardInterrupt).
+        if e.code == 130 and isinstance(getattr(e.__context__, "__cause__", None), KeyboardInterrupt):
+            _say_interrupted()
+        raise
+
+
+def _say_interrupted() -> None:
+    # Every output is renamed into place when complete, so what finished is kept and nothing is half written.
+    typer.secho("interrupted: what had finished is kept; `lptpipe resume --work W` continues a run, "
+                "`lptpipe train ... --resume` a training", fg=typer.colors.RED, err=True)
 
 
 if __name__ == "__main__":

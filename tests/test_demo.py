@@ -33,22 +33,30 @@ def test_demo_makes_the_data_runs_submits_scores_and_reruns_only_what_a_set_chan
     assert by_class["all"]["recall"] > 0.9 and "TQ by class" in out
 
     # Again: the dataset and every stage are reused.
-    code, out = _demo(demo, "--backend", "oracle")
+    code, out = _demo(demo, "--backend", "oracle", "--keyframes", 3)
     assert code == 0, out
     assert "dataset: reusing" in out and "12 up to date" in out
     assert json.loads((demo / "metrics.json").read_text()) == first
+    # Not for another world: the dataset there was made with other options.
+    for other, message in ((("--keyframes", 40), "holds the dataset of --keyframes 3"),
+                           (("--keyframes", 3, "--seed", 1), "holds the dataset of --seed 0")):
+        code, out = _demo(demo, "--backend", "oracle", *other)
+        assert code == 2 and message in out and "stage run(s)" not in out, out
+    assert json.loads((demo / "metrics.json").read_text()) == first
 
     # A --set reruns the stages it changes and those after them, nothing before.
-    code, out = _demo(demo, "--backend", "oracle", "--set", "backproject.k=1")
+    code, out = _demo(demo, "--backend", "oracle", "--keyframes", 3, "--set", "backproject.k=1")
     assert code == 0, out
     assert "2 scene(s): 6 stage run(s), 6 up to date" in out
     assert json.loads((demo / "metrics.json").read_text()) != first
     assert "warning:" not in out
 
     # The later-view vote reads later scans: the demo still submits and scores, and says it is not admissible.
-    code, out = _demo(demo, "--backend", "oracle", "--set", "backproject.k=1", "--set", "stitch.later_view_vote=true")
+    code, out = _demo(demo, "--backend", "oracle", "--keyframes", 3, "--set", "backproject.k=1", "--set",
+                      "stitch.later_view_vote=true")
     assert code == 0 and "2 scene(s): 2 stage run(s), 10 up to date" in out, out
-    assert "warning:" in out and "stitch.later_view_vote" in out and "forbids future data" in out
+    assert "is in the challenge layout (6 keyframes) but not admissible" in out and "is valid" not in out
+    assert "stitch.later_view_vote" in out and "forbids future data" in out
 
 
 def test_a_bad_set_stops_the_demo_before_any_data_is_made(tmp_path):
@@ -57,6 +65,9 @@ def test_a_bad_set_stops_the_demo_before_any_data_is_made(tmp_path):
     assert code == 2
     assert "backproject.window" in out
     assert not demo.exists()
+    # So does a checkpoint that is none.
+    code, out = _demo(demo, "--checkpoint", tmp_path / "none.safetensors")
+    assert code == 2 and "model checkpoint not found" in out and not demo.exists(), out
 
 
 @pytest.mark.slow

@@ -267,7 +267,7 @@ def test_min_inst_points_around_ground_truth_sizes(scenes, nusc, mini_reader, tm
 
 
 def test_a_split_the_dataset_does_not_fully_hold_is_refused(mini_reader) -> None:
-    with pytest.raises(DatasetError, match=r"split val has 150 scenes; 146 are not in version v1\.0-mini"):
+    with pytest.raises(DatasetError, match=r"split val has 150 scenes; 146 of them are not in version v1\.0-mini"):
         evaluate(mini_reader, "val", lambda token: np.zeros(1, np.uint16))
     with pytest.raises(DatasetError, match="unknown split 'nope'"):
         evaluate(mini_reader, "nope", lambda token: np.zeros(1, np.uint16))

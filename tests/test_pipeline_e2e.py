@@ -579,13 +579,15 @@ def test_a_zombie_holds_no_lock():
     assert not pid_alive(child.pid) and pid_alive(os.getpid())
 
 
-def test_ctrl_c_says_what_is_kept(monkeypatch, capsys):
+def test_ctrl_c_says_what_is_kept(oracle_run, monkeypatch, capsys):
     import lptpipe.cli
+    import lptpipe.workdir
 
-    def interrupted():
+    def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(lptpipe.cli, "app", interrupted)
+    monkeypatch.setattr(lptpipe.workdir, "load_settings", interrupted)  # Ctrl-C inside a command, through typer
+    monkeypatch.setattr(sys, "argv", ["lptpipe", "status", "--work", str(oracle_run)])
     with pytest.raises(SystemExit) as exit_info:
         lptpipe.cli.main()
     assert exit_info.value.code == 130 and "interrupted: what had finished is kept" in capsys.readouterr().err

@@ -49,7 +49,8 @@ def test_scenes_and_splits(mini_reader):
         mini_reader.split_scene_names("test")
     # A submission or an evaluation takes whole splits only: val is not whole in mini.
     assert mini_reader.whole_split_scene_names("mini_val") == ["scene-0103", "scene-0916"]
-    with pytest.raises(DatasetError, match=f"split val has 150 scenes; {150 - len(val)} are not in version v1.0-mini"):
+    missing = 150 - len(val)
+    with pytest.raises(DatasetError, match=f"split val has 150 scenes; {missing} of them are not in version v1.0-mini"):
         mini_reader.whole_split_scene_names("val")
 
 

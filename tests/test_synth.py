@@ -7,6 +7,7 @@ their own tiny datasets (1-2 scenes, 1-3 keyframes).
 from __future__ import annotations
 
 import json
+import os
 from collections import defaultdict
 from itertools import pairwise
 from pathlib import Path
@@ -463,3 +464,30 @@ def test_cli_makes_refuses_and_overwrites(tmp_path):
     assert bad.exit_code == 2 and "heavy" in bad.output
     assert runner.invoke(app, ["synth", "--out", str(tmp_path / "b"), "--keyframes", "0"]).exit_code == 2
     assert not (tmp_path / "b").exists()
+
+
+def test_out_as_dot_or_a_symlink_and_a_failed_overwrite_leave_things_as_they_were(tmp_path, monkeypatch):
+    from lptpipe.data.synth import make_dataset
+
+    real = tmp_path / "real"
+    real.mkdir()
+    (tmp_path / "link").symlink_to(real)
+    make_dataset(tmp_path / "link", scenes=1, keyframes=1, seed=2)
+    assert (real / MARKER).is_file() and (tmp_path / "link").is_symlink()
+    before = all_files(real)
+    monkeypatch.chdir(real)
+    make_dataset(Path("."), scenes=1, keyframes=1, seed=2, overwrite=True)
+    assert all_files(real) == before
+    # The swap fails half-way: the earlier dataset is back in place and nothing hidden is left beside it.
+    replace = os.replace
+
+    def fail_on_the_new_one(src, dst):
+        if ".synth-" in str(src):
+            raise OSError(16, "Device or resource busy")
+        replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", fail_on_the_new_one)
+    with pytest.raises(DatasetError, match="writing the dataset failed"):
+        make_dataset(real, scenes=1, keyframes=1, seed=3, overwrite=True)
+    monkeypatch.setattr(os, "replace", replace)
+    assert all_files(real) == before and sorted(p.name for p in tmp_path.iterdir()) == ["link", "real"]

@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from lptpipe.errors import ConfigError
+
 
 def demo(
     directory: Annotated[
@@ -20,7 +22,7 @@ def demo(
     ] = None,
     keyframes: Annotated[int, typer.Option("--keyframes", min=1, max=400, help="Keyframes per synthetic scene.")] = 40,
     seed: Annotated[
-        int, typer.Option("--seed", help="Seed of the synthetic dataset (the shipped model never saw 0).")
+        int, typer.Option("--seed", min=0, help="Seed of the synthetic dataset (the shipped model never saw 0).")
     ] = 0,
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Scenes processed in parallel.")] = 2,
     set_: Annotated[
@@ -46,6 +48,7 @@ def demo(
     from lptpipe.data.synth import make_dataset
     from lptpipe.evaluation.evaluate import score
     from lptpipe.evaluation.table import render_table, render_tq_table
+    from lptpipe.inference.model_backend import check_checkpoint_fits
     from lptpipe.submission.report import render_problems
     from lptpipe.workdir import (
         RunSettings,
@@ -66,8 +69,13 @@ def demo(
         checkpoint=str(checkpoint.resolve()) if checkpoint else None,
         jobs=jobs,
     )
-    settings.checked_params()  # a bad --set stops the demo before any data is made or anything recorded
+    params = settings.checked_params()  # a bad --set stops the demo before any data is made or anything recorded
+    if directory.exists() and not directory.is_dir():
+        raise ConfigError(f"--dir {directory} is a file, not a folder")
+    if params["infer"]["backend"] == "model":
+        check_checkpoint_fits(checkpoint, params)
     if (data / version).is_dir():
+        check_reused_dataset(data, seed, keyframes)
         typer.echo(f"dataset: reusing {data}", err=True)
     else:
         typer.echo(
@@ -75,7 +83,7 @@ def demo(
         )
         make_dataset(data, version=version, seed=seed, keyframes=keyframes)
     reader = NuScenesReader(data, version)
-    scenes = reader.split_scene_names(split)
+    scenes = reader.whole_split_scene_names(split)  # the submission and the score need all of mini_val
     settings = dataclasses.replace(settings, scenes=tuple(scenes))
     record_settings(work, settings)
     result = execute(work, settings, scenes=scenes)
@@ -88,10 +96,13 @@ def demo(
         typer.echo(render_problems(problems, results, split), err=True)
         typer.echo(f"nothing was written: {results} is as it was", err=True)
         raise typer.Exit(1)
-    typer.echo(f"submission: {results} is valid ({sum(len(reader.scene(s)) for s in scenes)} keyframes)", err=True)
     future = future_data_problem(work, scenes)
+    keyframes_written = sum(len(reader.scene(s)) for s in scenes)
     if future:
-        typer.echo(f"warning: {future}", err=True)
+        typer.echo(f"submission: {results} is in the challenge layout ({keyframes_written} keyframes) but not "
+                   f"admissible: {future}", err=True)
+    else:
+        typer.echo(f"submission: {results} is valid ({keyframes_written} keyframes)", err=True)
 
     evaluator = score(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking")
     metrics, by_class = evaluator.result(), evaluator.tq_by_class()
@@ -101,3 +112,23 @@ def demo(
     typer.echo(f"metrics written to {directory / 'metrics.json'}")
     typer.echo("")
     typer.echo(render_tq_table(by_class))
+
+
+def check_reused_dataset(data: Path, seed: int, keyframes: int) -> None:
+    """ConfigError unless the dataset already in the demo's folder is the one --seed and --keyframes ask for (its
+    lptpipe_synth.json says how it was made): a demo must not print another world's metrics for these options."""
+    import json
+
+    from lptpipe.data.synth import MARKER
+
+    try:
+        made = json.loads((data / MARKER).read_text())
+    except (OSError, ValueError):
+        raise ConfigError(f"{data}: holds a dataset that lptpipe synth did not record ({MARKER} missing or "
+                          f"unreadable); give the demo another --dir") from None
+    asked = {"seed": seed, "keyframes": keyframes}
+    differ = {key: made.get(key) for key, value in asked.items() if made.get(key) != value}
+    if differ:
+        shown = ", ".join(f"--{key} {made.get(key)}" for key in differ)
+        raise ConfigError(f"{data}: holds the dataset of {shown}, not the one asked for; give another --dir, or "
+                          f"delete {data} to make the new one there")

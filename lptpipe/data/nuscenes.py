@@ -505,8 +505,8 @@ class NuScenesReader:
             shown = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
             raise DatasetError(
                 self.dataroot / self.version,
-                f"split {split} has {len(official)} scenes; {len(missing)} are not in version {self.version} "
-                f"({shown}), and submissions and the devkit take whole splits only",
+                f"split {split} has {len(official)} scenes; {len(missing)} of them are not in version "
+                f"{self.version} ({shown}), and submissions and the devkit take whole splits only",
             )
         return names
 

@@ -64,9 +64,15 @@ def _move_into_place(tmp: Path, out: Path, replace: bool) -> None:
     """Swap the finished dataset in; the earlier one (when replaced) is removed only afterwards."""
     if replace:
         old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.replace(out, old / "dataset")
-        os.replace(tmp, out)
-        shutil.rmtree(old)
+        try:
+            os.replace(out, old / "dataset")
+            try:
+                os.replace(tmp, out)
+            except OSError:
+                os.replace(old / "dataset", out)  # the earlier dataset goes back where it was
+                raise
+        finally:
+            shutil.rmtree(old, ignore_errors=True)  # never left behind: it would block the next --overwrite
         return
     if out.exists():
         try:
@@ -100,7 +106,7 @@ def make_dataset(
     from lptpipe.data.synth.scene import SceneSpec, make_scene
     from lptpipe.data.synth.writer import DatasetWriter
 
-    out = Path(out)
+    given, out = Path(out), Path(out).resolve()  # "." and symlinks: the temporary folder goes beside the real one
     if traffic not in TRAFFIC:
         raise ConfigError(f"unknown traffic {traffic!r}; choose one of {', '.join(TRAFFIC)}")
     if not isinstance(seed, int) or seed < 0:
@@ -143,8 +149,8 @@ def make_dataset(
         _move_into_place(tmp, out, replace)
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise DatasetError(out, f"writing the dataset failed ({e})") from e
+        raise DatasetError(given, f"writing the dataset failed ({e})") from e
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return out
+    return given
