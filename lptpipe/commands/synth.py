@@ -44,7 +44,8 @@ def synth(
         typer.Option(
             min=1,
             help="Number of scenes (default: all of the version's list). mini: the first N of the ten in name "
-            "order; trainval: about 80 percent from train, then val; test: the first N test scenes.",
+            "order; trainval: about 80 percent from train, then val; test: the first N test scenes. A split "
+            "only partly made can be run and trained on, not submitted or scored (whole splits only).",
         ),
     ] = None,
     keyframes: Annotated[
