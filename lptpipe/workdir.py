@@ -374,7 +374,8 @@ def write_submission(
         if not installed:
             roll_back_install(staging, results_dir, split)  # interrupted while moving in: the earlier one back
         shutil.rmtree(staging, ignore_errors=True)
-        if made and not installed:
-            with contextlib.suppress(OSError):
-                results_dir.rmdir()  # made for this submission, which is not there: "as it was" is no folder
+        if made and not installed:  # made for this submission, which is not there: "as it was" is no folder
+            for folder in (npz_dir(results_dir, split).parent, results_dir):
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
     return dataclasses.replace(written, stale=stale), []

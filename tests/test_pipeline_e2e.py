@@ -291,18 +291,26 @@ def test_a_submit_that_fails_leaves_the_earlier_submission_as_it_was(oracle_run,
     # Interrupted while the new folders move in: the earlier submission is put back whole.
     import lptpipe.submission.writer as writer
 
-    replace, moves = os.replace, []
+    replace, moves, stop_at = os.replace, [], [3]
 
     def replace_until_interrupted(src, dst):
         if ".replaced" in str(dst) or Path(dst) in (results / "panoptic" / "mini_val", results / "mini_val"):
             moves.append(dst)
-            if len(moves) == 3:  # the earlier keyframe folder is out, the new one in, the earlier meta folder not
+            if len(moves) == stop_at[0]:  # the earlier keyframe folder out, the new one in, the earlier meta not
                 raise OSError(5, "Input/output error")
         replace(src, dst)
 
     monkeypatch.setattr(writer.os, "replace", replace_until_interrupted)
     with pytest.raises(OSError, match="Input/output error"):
         cli(*submit)
+    # Into a folder that did not exist: nothing of it is left (the keyframe folder had moved in).
+    fresh, results = results, tmp_path / "fresh"
+    moves.clear()
+    stop_at[0] = 2  # no earlier folders to move out: the new keyframe folder in, not its meta folder
+    with pytest.raises(OSError, match="Input/output error"):
+        cli("submit", "--work", oracle_run, "--split", "mini_val", "--out", results)
+    assert not results.exists()
+    results = fresh
     monkeypatch.setattr(writer.os, "replace", replace)
     assert file_bytes(results) == submitted and sorted(p.name for p in results.iterdir()) == ["mini_val", "panoptic"]
     # Killed (SIGKILL) with the earlier keyframe folder moved out: the next submit puts it back first, even one that

@@ -186,6 +186,8 @@ def install_split(staging: Path, results_dir: Path, split: str) -> tuple[Path, .
                                         strict=True)):
         if dest.exists():
             os.replace(dest, replaced / str(i))
+        else:
+            (replaced / f"{i}.absent").touch()  # nothing to put back: the new folder just goes
         dest.parent.mkdir(parents=True, exist_ok=True)
         os.replace(new, dest)
     (staging / _INSTALLED).touch()
@@ -200,9 +202,10 @@ def roll_back_install(staging: Path, results_dir: Path, split: str) -> None:
     if (staging / _INSTALLED).exists() or not replaced.is_dir():
         return
     for i, dest in enumerate(_split_folders(results_dir, split)):
-        old = replaced / str(i)
-        if not old.exists():
-            continue
+        old, absent = replaced / str(i), replaced / f"{i}.absent"
+        if not (old.exists() or absent.exists()):
+            continue  # the install had not reached this folder
         if dest.exists():  # the new folder had moved in: it goes back to staging, deleted with it
             os.replace(dest, staging / f".discarded-{i}")
-        os.replace(old, dest)
+        if old.exists():
+            os.replace(old, dest)
