@@ -66,13 +66,17 @@ def _move_into_place(tmp: Path, out: Path, replace: bool) -> None:
         old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
         try:
             os.replace(out, old / "dataset")
-            try:
-                os.replace(tmp, out)
-            except OSError:
-                os.replace(old / "dataset", out)  # the earlier dataset goes back where it was
-                raise
-        finally:
+        except OSError:
             shutil.rmtree(old, ignore_errors=True)  # never left behind: it would block the next --overwrite
+            raise
+        try:
+            os.replace(tmp, out)
+        except OSError:
+            # The earlier dataset goes back where it was; should that fail too, it stays in `old`, never deleted.
+            os.replace(old / "dataset", out)
+            shutil.rmtree(old, ignore_errors=True)
+            raise
+        shutil.rmtree(old)
         return
     if out.exists():
         try:
