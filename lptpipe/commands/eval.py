@@ -88,6 +88,7 @@ def eval_command(
         # The validator has checked that submission.json exists and names a valid task.
         with open(submission_json_path(results, split)) as f:
             scored_task = json.load(f)["meta"]["task"]
+        check_output_paths(out, scored_task)
         predictions = SubmissionFolder(results, split)
         source = str(results)
     else:
@@ -104,16 +105,13 @@ def eval_command(
             raise ConfigError(f"{work}: {len(not_run)} scene(s) of {split} were never run here: {', '.join(not_run)}")
         scored_task = task or "tracking"
         out = out if out is not None else Path(work) / f"metrics-{split}-{scored_task}.json"
-        check_output_path(out)
+        check_output_paths(out, scored_task)  # before the status check hashes the raw inputs
         predictions = WorkDirPredictions(work, reader, scenes)
         future = future_data_problem(work, scenes)
         if future:
             typer.echo(f"note: offline figures. {future}", err=True)
         source = str(work)
 
-    check_output_path(out)
-    if scored_task == "tracking":
-        check_output_path(tq_breakdown_path(out))
     evaluator = score(reader, split, predictions, task=scored_task, min_inst_points=min_inst_points,
                       progress=progress)
     metrics = evaluator.result()
@@ -135,13 +133,16 @@ def tq_breakdown_path(metrics_json: Path) -> Path:
     return metrics_json.with_name(f"{metrics_json.stem}.tq-by-class.json")
 
 
-def check_output_path(path: Path) -> None:
-    """ConfigError unless a file can be written at `path`: checked before scoring, which takes minutes on a split."""
-    if path.is_dir():
-        raise ConfigError(f"--out {path} is a folder; give the metrics file to write, e.g. {path / 'metrics.json'}")
-    parent = next((p for p in path.parents if p.exists()), None)
-    if parent is not None and not parent.is_dir():
-        raise ConfigError(f"--out {path}: {parent} is a file, not a folder")
+def check_output_paths(out: Path, task: str) -> None:
+    """ConfigError unless the metrics file (and, for tracking, the TQ breakdown beside it) can be written: checked
+    before scoring, which takes minutes on a split."""
+    for path in (out, tq_breakdown_path(out)) if task == "tracking" else (out,):
+        if path.is_dir():
+            raise ConfigError(f"--out {path} is a folder; give the metrics file to write, e.g. "
+                              f"{path / 'metrics.json'}")
+        parent = next((p for p in path.parents if p.exists()), None)
+        if parent is not None and not parent.is_dir():
+            raise ConfigError(f"--out {path}: {parent} is a file, not a folder")
 
 
 def write_json(path: Path, content: dict) -> None:
