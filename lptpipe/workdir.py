@@ -181,7 +181,7 @@ def unfinished_scenes(work_dir: Path, scenes: Sequence[str], settings: RunSettin
     for scene in scenes:
         cell = table.cell(scene, FINAL_STAGE)
         if cell.state != CELL_DONE:
-            out[scene] = f"{FINAL_STAGE} {cell.state}" + (f" ({cell.detail})" if cell.detail else "")
+            out[scene] = f"{FINAL_STAGE} {cell.describe()}"
     return out
 
 
@@ -285,8 +285,10 @@ def execute(
     only_stage: str | None = None,
     scenes: Sequence[str] | None = None,
     show_progress: bool = True,
+    digests: Any = None,
 ) -> Any:
-    """Run the pipeline of `stages.STAGES` with the recorded settings; returns the runner's RunResult."""
+    """Run the pipeline of `stages.STAGES` with the recorded settings; returns the runner's RunResult.
+    digests: a DigestCache that already holds the raw inputs' digests (None: a new one)."""
     from lptpipe.pipeline.runner import run_pipeline
     from stages import STAGES
 
@@ -300,6 +302,7 @@ def execute(
         from_stage=from_stage,
         only_stage=only_stage,
         show_progress=show_progress,
+        digests=digests,
     )
 
 

@@ -72,8 +72,7 @@ def demo(
     params = settings.checked_params()  # a bad --set stops the demo before any data is made or anything recorded
     if directory.exists() and not directory.is_dir():
         raise ConfigError(f"--dir {directory} is a file, not a folder")
-    if params["infer"]["backend"] == "model":
-        check_checkpoint_fits(checkpoint, params)
+    check_checkpoint_fits(checkpoint, params)
     if (data / version).is_dir():
         check_reused_dataset(data, seed, keyframes)
         typer.echo(f"dataset: reusing {data}", err=True)

@@ -24,9 +24,7 @@ def resume(
     from lptpipe.workdir import execute, load_settings
 
     settings = load_settings(work)
-    params = settings.params()
-    if params["infer"]["backend"] == "model":
-        check_checkpoint_fits(settings.checkpoint, params)
+    check_checkpoint_fits(settings.checkpoint, settings.params())
     result = execute(work, settings, jobs=jobs, show_progress=not quiet)
     typer.echo(result.summary(), err=True)
     if not result.ok:

@@ -10,6 +10,7 @@ import typer
 from lptpipe.errors import ConfigError
 
 if TYPE_CHECKING:
+    from lptpipe.pipeline.fingerprint import DigestCache
     from lptpipe.workdir import RunSettings
 
 
@@ -60,6 +61,7 @@ def run(
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.inference.model_backend import check_checkpoint_fits
     from lptpipe.manifests import official_splits
+    from lptpipe.pipeline.fingerprint import DigestCache
     from lptpipe.pipeline.graph import StageGraph
     from lptpipe.workdir import RunSettings, check_scene_names, execute, record_settings
     from stages import STAGES
@@ -92,23 +94,23 @@ def run(
             f"{Path(data) / version}: no panoptic ground truth (panoptic.json), so the oracle backend cannot run "
             f"on {split or 'these scenes'}; use --backend model"
         )
-    if params["infer"]["backend"] == "model":
-        check_checkpoint_fits(checkpoint, params)
+    check_checkpoint_fits(checkpoint, params)
+    digests = DigestCache()  # the raw inputs are hashed once, for the --only check and the run
     if only_stage is not None:
-        check_only_inputs(work, settings, scenes, only_stage)
+        check_only_inputs(work, settings, scenes, only_stage, digests)
     notes: list[str] = []
     record_settings(work, settings, notes)
     for note in notes:
         typer.echo(f"note: {note}", err=True)
-    result = execute(
-        work, settings, jobs=jobs, from_stage=from_stage, only_stage=only_stage, scenes=scenes, show_progress=not quiet
-    )
+    result = execute(work, settings, jobs=jobs, from_stage=from_stage, only_stage=only_stage, scenes=scenes,
+                     show_progress=not quiet, digests=digests)
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)
 
 
-def check_only_inputs(work: Path, settings: RunSettings, scenes: list[str], only_stage: str) -> None:
+def check_only_inputs(work: Path, settings: RunSettings, scenes: list[str], only_stage: str,
+                      digests: DigestCache) -> None:
     """ConfigError unless, with the new settings, every stage before `only_stage` is done and current in every
     scene: --only reruns that stage alone, so settings it cannot run with must not be recorded."""
     from lptpipe.pipeline.graph import StageGraph
@@ -120,13 +122,12 @@ def check_only_inputs(work: Path, settings: RunSettings, scenes: list[str], only
     needed = [name for name in graph.names if only_stage in graph.downstream_of(name) and name != only_stage]
     if not needed:
         return
-    table = work_status(work, scenes, STAGES, settings.params(), pipeline_resources(settings))
+    table = work_status(work, scenes, STAGES, settings.params(), pipeline_resources(settings), digests)
     blocked = []
     for scene in scenes:
         stage = next((name for name in needed if table.cell(scene, name).state != CELL_DONE), None)
         if stage is not None:
-            cell = table.cell(scene, stage)
-            blocked.append(f"{scene}: {stage} {cell.state}" + (f" ({cell.detail})" if cell.detail else ""))
+            blocked.append(f"{scene}: {stage} {table.cell(scene, stage).describe()}")
     if blocked:
         shown = "; ".join(blocked[:5]) + ("; ..." if len(blocked) > 5 else "")
         raise ConfigError(

@@ -56,10 +56,13 @@ def resolve_checkpoint(path: str | Path | None) -> Path:
     return resolved.resolve()
 
 
-def check_checkpoint_fits(path: str | Path | None, params: Mapping[str, Mapping[str, Any]]) -> Path:
-    """The checkpoint resolve_checkpoint gives, checked to be a readable lptpipe checkpoint whose training projected
-    scans as the run's [project] parameters do (ConfigError otherwise): a network fed range images of another size
-    or field of view labels them without complaint, and badly."""
+def check_checkpoint_fits(path: str | Path | None, params: Mapping[str, Mapping[str, Any]]) -> Path | None:
+    """For the model backend, the checkpoint resolve_checkpoint gives, checked to be a readable lptpipe checkpoint
+    whose training projected scans as the run's [project] parameters do (ConfigError otherwise): a network fed range
+    images of another size or field of view labels them without complaint, and badly. None for the oracle, which
+    reads no checkpoint."""
+    if params["infer"]["backend"] != "model":
+        return None
     checkpoint = resolve_checkpoint(path)
     read_checkpoint_config(checkpoint)
     metadata = read_checkpoint_metadata(checkpoint)

@@ -53,6 +53,10 @@ class StatusCell:
     state: str
     detail: str | None = None
 
+    def describe(self) -> str:
+        """'state (detail)', or the state alone: for messages that quote one cell."""
+        return f"{self.state} ({self.detail})" if self.detail else self.state
+
 
 @dataclass(frozen=True)
 class StatusTable:
