@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from lptpipe.data.npz import read_npz_array, read_single_array_npz
-from lptpipe.data.nuscenes import NuScenesReader, scan_point_count
+from lptpipe.data.npz import read_single_array_npz
+from lptpipe.data.nuscenes import NuScenesReader, read_panoptic, scan_point_count
 from lptpipe.errors import DatasetError
 from lptpipe.submission.labels import label_value_problems
 from lptpipe.submission.layout import (
@@ -223,10 +223,9 @@ def _ground_truth_length(keyframe: ExpectedKeyframe) -> int | None:
     if keyframe.panoptic_path is None:
         return None
     try:
-        labels = read_npz_array(keyframe.panoptic_path, "data")
-    except Exception:  # a damaged ground truth: the length stays unchecked, and the scan's problem is reported
+        return int(read_panoptic(keyframe.panoptic_path, None).shape[0])
+    except DatasetError:  # a damaged ground truth: the length stays unchecked, and the scan's problem is reported
         return None
-    return int(labels.shape[0]) if labels.ndim == 1 else None
 
 
 def check_panoptic_file(path: Path, num_points: int | None) -> list[tuple[str, str]]:
