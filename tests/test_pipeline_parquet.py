@@ -149,3 +149,27 @@ def test_a_writer_with_no_writes_leaves_an_empty_valid_file(tmp_path):
     with RowGroupReader(tmp_path / "empty.parquet", SCHEMA) as reader:
         assert (reader.num_row_groups, reader.num_rows) == (0, 0)
         assert list(reader.iter_row_groups()) == []
+
+
+def test_every_bit_flipped_in_the_pages_is_an_error_never_other_values(tmp_path):
+    path = tmp_path / "a.parquet"
+    groups = triplets(sizes=(300,))
+    write(path, groups)
+    data = path.read_bytes()
+    footer = int.from_bytes(data[-8:-4], "little") + 8  # the footer, its length and the closing magic
+    caught = 0
+    for position in range(4, len(data) - footer, 3):  # every third byte of the column chunks keeps it fast
+        broken = bytearray(data)
+        broken[position] ^= 0x10
+        path.write_bytes(bytes(broken))
+        with RowGroupReader(path, SCHEMA) as reader:
+            try:
+                table = reader.read_row_group(0)
+            except WorkFileError as e:
+                assert "a.parquet: corrupt Parquet in row group 0 (" in str(e)
+                caught += 1
+                continue
+        # A flip the reader lets through must leave the values as written (a page header field no read uses).
+        for name in SCHEMA.names:
+            np.testing.assert_array_equal(column_numpy(table, name), groups[0][name])
+    assert caught > 0.95 * len(range(4, len(data) - footer, 3))
