@@ -325,7 +325,40 @@ def write_submission(
     on the way (a corrupt label file, a full disk, Ctrl-C) or an invalid result leaves results_dir as it was.
     Returns (the writer's WrittenSubmission, its `stale` the earlier files removed; the validator's problems,
     with results_dir's paths: empty when the submission was installed).
+    A second submit into the same results_dir while one runs is refused before it writes anything.
     """
+    from lptpipe.pipeline.lock import FolderItselfLock
+
+    results_dir = Path(results_dir)
+    if results_dir.exists() and not results_dir.is_dir():
+        raise ConfigError(f"--out {results_dir} is a file, not a folder")
+    made = not results_dir.exists()
+    results_dir.mkdir(parents=True, exist_ok=True)
+    # Two submits into one folder would move each other's folders out from under them.
+    lock = FolderItselfLock(results_dir, "another `lptpipe submit`")
+    try:
+        lock.acquire()
+    except LptpipeError:
+        if made:
+            with contextlib.suppress(OSError):
+                results_dir.rmdir()
+        raise
+    try:
+        return _write_submission_locked(work_dir, reader, scenes, results_dir, made, split, task, flags)
+    finally:
+        lock.release()
+
+
+def _write_submission_locked(
+    work_dir: Path,
+    reader: NuScenesReader,
+    scenes: Sequence[str],
+    results_dir: Path,
+    made: bool,
+    split: str,
+    task: str,
+    flags: Mapping[str, bool] | None,
+) -> Any:
     import dataclasses
     import os
     import shutil
@@ -336,12 +369,9 @@ def write_submission(
     from lptpipe.submission.validator import validate_submission
     from lptpipe.submission.writer import SubmissionWriter, foreign_entries, install_split, roll_back_install
 
-    results_dir = Path(results_dir)
-    if results_dir.exists() and not results_dir.is_dir():
-        raise ConfigError(f"--out {results_dir} is a file, not a folder")
     host = socket.gethostname().replace("/", "_")
     prefix = f"{_STAGING_PREFIX}{split}-{host}-"
-    for leftover in sorted(results_dir.glob(f"{prefix}*")) if results_dir.is_dir() else ():
+    for leftover in sorted(results_dir.glob(f"{prefix}*")):
         pid = leftover.name[len(prefix):]
         if pid.isdigit() and not pid_alive(int(pid)):  # a submit on this host that was killed
             roll_back_install(leftover, results_dir, split)
@@ -354,8 +384,6 @@ def write_submission(
             f"{submission_json_path(results_dir, split).parent} whole, and they hold what no submission writes: "
             f"{shown}; move it away or give another --out"
         )
-    made = not results_dir.exists()
-    results_dir.mkdir(parents=True, exist_ok=True)
     staging = results_dir / f"{prefix}{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)
     installed = False

@@ -253,6 +253,21 @@ def test_submit_names_every_bad_argument_at_once(oracle_run, tmp_path):
     assert code == 2 and "task must be one of" in out and "use_lidar" in out and not (tmp_path / "r").exists(), out
 
 
+def test_a_second_submit_into_a_folder_being_written_is_refused_and_writes_nothing(oracle_run, tmp_path):
+    from lptpipe.pipeline.lock import FolderItselfLock
+
+    results = tmp_path / "results"
+    submit = ["submit", "--work", oracle_run, "--split", "mini_val", "--out", results]
+    assert cli(*submit)[0] == 0
+    submitted = file_bytes(results)
+    with FolderItselfLock(results, "a submit"):  # as a submit in another process holds it
+        code, out = cli(*submit)
+        assert code == 2 and f"{results} is in use: another `lptpipe submit` is writing it now" in out, out
+        assert file_bytes(results) == submitted
+        assert sorted(p.name for p in results.iterdir()) == ["mini_val", "panoptic"]  # no lock file in it
+    assert cli(*submit)[0] == 0 and file_bytes(results) == submitted
+
+
 def test_a_submit_that_fails_leaves_the_earlier_submission_as_it_was(oracle_run, tmp_path, monkeypatch):
     from lptpipe.submission.writer import SubmissionWriter, encode_npz
 

@@ -1,5 +1,6 @@
 """One lock per folder a process writes, so two lptpipe runs never write the same scene (SceneLock) or train the
-same run folder (lptpipe.training.run_dir.RunLock): both are a FolderLock.
+same run folder (lptpipe.training.run_dir.RunLock): both are a FolderLock. A results folder, which is uploaded as it
+is, takes a FolderItselfLock instead, which puts no file in it.
 
 fcntl.flock on <scene>/lptpipe.lock, non-blocking: the second run fails that scene at once, naming
 the holder. The kernel drops a flock when its process dies, however it dies, so a killed run never
@@ -67,6 +68,38 @@ class FolderLock:
             self._fd = None
 
     def __enter__(self) -> FolderLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+class FolderItselfLock:
+    """`with FolderItselfLock(folder, what):` flock on the folder's own inode, non-blocking, or a LptpipeError that
+    says `what` holds it. Nothing is written into the folder, so its contents stay exactly what is delivered; the
+    price is that the error cannot name the holder's pid."""
+
+    def __init__(self, folder: Path, what: str) -> None:
+        self.folder = Path(folder)
+        self.what = what
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        fd = os.open(self.folder, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise LptpipeError(f"{self.folder} is in use: {self.what} is writing it now; wait for it to end") from None
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            os.close(fd)  # closing the last descriptor of the open file drops the flock
+
+    def __enter__(self) -> FolderItselfLock:
         self.acquire()
         return self
 
