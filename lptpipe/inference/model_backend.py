@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 import lptpipe
+from lptpipe.device import usable_device
 from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.panoptic import PanopticImage
@@ -106,11 +107,8 @@ def parse_device(device: str, autocast: bool) -> torch.device:
 
 
 def check_device(device: str, autocast: bool) -> torch.device:
-    """parse_device, and a ConfigError where the device is CUDA and this torch has none."""
-    parsed = parse_device(device, autocast)
-    if parsed.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"infer.device is {device!r} but this torch has no usable CUDA device; use device cpu")
-    return parsed
+    """parse_device, and a ConfigError where this machine has no such device (lptpipe.device.usable_device)."""
+    return usable_device(parse_device(device, autocast), f"infer.device {device!r}")
 
 
 def prediction_to_native(prediction: PanopticPrediction, image: np.ndarray) -> PanopticImage:
