@@ -340,9 +340,11 @@ def test_a_submit_that_fails_leaves_the_earlier_submission_as_it_was(oracle_run,
     # What a killed submit leaves (a staging folder, a temporary file) goes with the next one.
     (killed / "panoptic").mkdir(parents=True)
     (results / "panoptic" / "mini_val" / f".{old.name}.tmp4242").write_bytes(b"half")
+    (results / "mini_val" / ".submission.json.tmp4242").write_bytes(b"half")
     code, out = cli(*submit)
     assert code == 0 and "removed 1 file(s) of an earlier submission" in out, out
     assert not old.exists() and len(list(old.parent.iterdir())) == len(submitted) - 2
+    assert [p.name for p in (results / "mini_val").iterdir()] == ["submission.json"]
     assert sorted(p.name for p in results.iterdir()) == ["mini_val", "panoptic"]
     assert all(file_bytes(results)[name] != content for name, content in submitted.items() if name.endswith(".npz")
                and name in file_bytes(results))

@@ -241,6 +241,7 @@ def test_every_problem_is_reported_together(tiny_reader, tmp_path):
     (folder / "notatoken_panoptic.npz").write_bytes(encode_npz(good[1]))   # extra, unknown token
     (folder / "readme.txt").write_text("hi")                               # extra, wrong name
     (folder / ".x_panoptic.npz.tmp123").write_bytes(b"")                   # leftover of a write
+    (folder / ".x_panoptic.npz.tmp").write_bytes(b"")                      # not a name the writer makes
     (folder / "sub").mkdir()                                               # extra folder
     with open(p[1], "wb") as f:
         np.save(f, good[1])                                                # bare .npy
@@ -281,7 +282,7 @@ def test_every_problem_is_reported_together(tiny_reader, tmp_path):
         (p[0].name, "missing file"),
         (f"{keyframes(tiny_reader, 'mini_train')[0].token}_panoptic.npz", "extra file"),
         ("notatoken_panoptic.npz", "extra file"), ("readme.txt", "extra file"),
-        (".x_panoptic.npz.tmp123", "extra file"), ("sub", "extra file"),
+        (".x_panoptic.npz.tmp123", "extra file"), (".x_panoptic.npz.tmp", "extra file"), ("sub", "extra file"),
         (p[1].name, "unreadable file"), (p[2].name, "unreadable file"),
         (p[3].name, "wrong key"), (p[4].name, "wrong key"),
         (p[5].name, "wrong dtype"), (p[6].name, "wrong dtype"),
@@ -301,6 +302,7 @@ def test_every_problem_is_reported_together(tiny_reader, tmp_path):
     assert "keyframe of scene-0061, which is not in split mini_val" in message(
         f"{keyframes(tiny_reader, 'mini_train')[0].token}_panoptic.npz", "extra file")
     assert "leftover temporary file" in message(".x_panoptic.npz.tmp123", "extra file")
+    assert message(".x_panoptic.npz.tmp", "extra file").startswith("not a keyframe file")
     assert "bare .npy" in message(p[1].name, "unreadable file")
     assert "keys: 'labels'" in message(p[3].name, "wrong key")
     assert "extra arrays 'extra'" in message(p[4].name, "wrong key")

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -25,6 +26,20 @@ DEFAULT_FLAGS: dict[str, bool] = {
 }
 NPZ_SUFFIX = "_panoptic.npz"
 NPZ_KEY = "data"
+
+# What the writer's atomic write is named while it writes, and leaves if killed: `.<name>.tmp<pid>`.
+_TEMPORARY = re.compile(r"\..+\.tmp\d+")
+
+
+def temporary_path(path: Path, pid: int) -> Path:
+    """Where the writer puts `path`'s bytes before renaming them into place."""
+    return path.with_name(f".{path.name}.tmp{pid}")
+
+
+def is_leftover_temporary(name: str) -> bool:
+    """Whether a file name is what temporary_path makes: the writer replaces such a file, the validator calls it
+    the leftover of an interrupted write."""
+    return _TEMPORARY.fullmatch(name) is not None
 
 _TRUE = ("true", "1", "yes")
 _FALSE = ("false", "0", "no")

@@ -34,6 +34,7 @@ from lptpipe.submission.layout import (
     NPZ_SUFFIX,
     TASKS,
     check_task,
+    is_leftover_temporary,
     npz_dir,
     submission_json_path,
 )
@@ -192,7 +193,7 @@ def _extra_problems(extras: list[tuple[str, Path, bool]], reader: NuScenesReader
         token = name[: -len(NPZ_SUFFIX)] if name.endswith(NPZ_SUFFIX) else None
         if is_dir:
             message = "unexpected folder"
-        elif name.startswith(".") and ".tmp" in name:
+        elif is_leftover_temporary(name):
             message = "leftover temporary file of an interrupted write"
         elif token is None:
             message = f"not a keyframe file (names are <lidar token>{NPZ_SUFFIX})"

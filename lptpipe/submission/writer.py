@@ -31,17 +31,17 @@ from lptpipe.submission.layout import (
     NPZ_KEY,
     NPZ_SUFFIX,
     check_task,
+    is_leftover_temporary,
     npz_dir,
     npz_path,
     submission_json_path,
     submission_meta,
+    temporary_path,
 )
 
 # The earliest time a zip entry can record; any fixed value makes the bytes reproducible.
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 _TOKEN = re.compile(r"[A-Za-z0-9_-]+")
-# What write_atomically leaves when killed: `.<name>.tmp<pid>`.
-_LEFTOVER = re.compile(r"\..+\.tmp\d+")
 
 
 class SubmissionError(LptpipeError):
@@ -66,7 +66,7 @@ def encode_npz(labels: np.ndarray) -> bytes:
 def write_atomically(path: Path, data: bytes) -> None:
     """Write to a temporary name beside `path`, then rename it into place."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = temporary_path(path, os.getpid())
     try:
         with open(tmp, "wb") as f:
             f.write(data)
@@ -154,12 +154,12 @@ def foreign_entries(results_dir: Path, split: str) -> list[Path]:
     folder = npz_dir(results_dir, split)
     if folder.is_dir():
         found += [p for p in sorted(folder.iterdir())
-                  if not (p.name.endswith(NPZ_SUFFIX) and p.is_file()) and not _LEFTOVER.fullmatch(p.name)]
+                  if not (p.name.endswith(NPZ_SUFFIX) and p.is_file()) and not is_leftover_temporary(p.name)]
     elif folder.exists():
         found.append(folder)
     meta = submission_json_path(results_dir, split)
     if meta.parent.is_dir():
-        found += [p for p in sorted(meta.parent.iterdir()) if p != meta]
+        found += [p for p in sorted(meta.parent.iterdir()) if p != meta and not is_leftover_temporary(p.name)]
     elif meta.parent.exists():
         found.append(meta.parent)
     return found
