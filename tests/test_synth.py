@@ -117,6 +117,50 @@ def test_same_seed_gives_identical_bytes_and_another_seed_another_world(tmp_path
         assert npz.files == ["data"] and npz["data"].dtype == np.uint16
 
 
+def test_scenes_made_by_worker_processes_give_the_same_dataset_byte_for_byte(tmp_path):
+    args = {"version": "v1.0-trainval", "seed": 5, "scenes": 3, "keyframes": 2, "sweeps": True}
+    order = []
+    one = all_files(make_dataset(tmp_path / "one", **args))
+    three = all_files(make_dataset(tmp_path / "three", jobs=3, progress=lambda name, stats: order.append(name),
+                                   **args))
+    assert one.keys() == three.keys() and [k for k in one if one[k] != three[k]] == []
+    scenes = json.loads((tmp_path / "three" / "v1.0-trainval" / "scene.json").read_text())
+    assert len(order) == 3 and order == [s["name"] for s in scenes]  # reported in scene order
+
+
+def test_a_scene_failing_in_a_worker_stops_synth_and_leaves_no_dataset(tmp_path, monkeypatch):
+    import lptpipe.data.synth as synth
+    from lptpipe.data.synth.scene import SceneSpec
+    from lptpipe.data.synth.writer import DatasetWriter
+
+    with pytest.raises(ConfigError, match="jobs must be a positive integer"):
+        make_dataset(tmp_path / "x", keyframes=1, jobs=0)
+    # The error of a scene made in a worker process reaches the caller: here the worker's world planning is given
+    # a seed it cannot take (make_dataset refuses such a seed before any worker starts).
+    writer = DatasetWriter(tmp_path / "tables", VERSION, labelled=True)
+    specs = [SceneSpec("scene-0061", 0, 1, "normal", False, True),
+             SceneSpec("scene-0103", -1, 1, "normal", False, True)]
+    try:
+        made = synth._made_scenes(specs, writer, jobs=2)
+        assert next(made)[0].name == "scene-0061"
+        with pytest.raises(ValueError):
+            next(made)
+    finally:
+        writer.close()
+    # Through make_dataset, the failure removes the half-made dataset: nothing is left beside --out.
+    real = synth._made_scenes
+
+    def failing_after_the_first(specs, writer, jobs):
+        made = real(specs, writer, jobs)
+        yield next(made)
+        raise RuntimeError("scene 2 failed")
+
+    monkeypatch.setattr(synth, "_made_scenes", failing_after_the_first)
+    with pytest.raises(RuntimeError, match="scene 2 failed"):
+        make_dataset(tmp_path / "out", scenes=2, keyframes=1, jobs=2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tables"]
+
+
 def test_a_scene_does_not_depend_on_how_many_scenes_are_made(tmp_path, mini_root):
     one = make_dataset(tmp_path / "one", version=VERSION, seed=0, scenes=1, keyframes=5)
     first = table(one, "scene")[0]["name"]
@@ -434,7 +478,8 @@ def test_bad_arguments_are_refused(tmp_path):
 def test_cli_help_explains_every_option():
     result = CliRunner().invoke(app, ["synth", "--help"], terminal_width=200)
     assert result.exit_code == 0
-    for option in ("--out", "--version", "--seed", "--scenes", "--keyframes", "--traffic", "--sweeps", "--overwrite"):
+    for option in ("--out", "--version", "--seed", "--scenes", "--keyframes", "--traffic", "--sweeps", "--overwrite",
+                   "--jobs"):
         assert option in result.output
     assert "v1.0-trainval" in result.output and "dense" in result.output
 

@@ -71,6 +71,10 @@ def synth(
             help="Replace an earlier synthetic dataset of the same version in --out.",
         ),
     ] = False,
+    jobs: Annotated[
+        int,
+        typer.Option("--jobs", min=1, help="Scenes made at once (worker processes); the dataset is the same."),
+    ] = 1,
 ) -> None:
     """Make a synthetic Panoptic nuScenes dataset that the official devkit loads and scores.
 
@@ -98,5 +102,6 @@ def synth(
         sweeps=sweeps,
         overwrite=overwrite,
         progress=report,
+        jobs=jobs,
     )
     typer.echo(f"wrote {version.value} to {root} in {time.perf_counter() - started:.1f} s")

@@ -13,11 +13,14 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 from lptpipe.errors import ConfigError, DatasetError
 
@@ -86,6 +89,38 @@ def _move_into_place(tmp: Path, out: Path, replace: bool) -> None:
     os.replace(tmp, out)
 
 
+def _make_scene_in_worker(spec: Any, root: Path, version: str) -> tuple[dict, list]:
+    from lptpipe.data.synth.scene import make_scene
+    from lptpipe.data.synth.writer import RecordingWriter
+
+    writer = RecordingWriter(root, version, spec.labelled)
+    stats = make_scene(spec, writer)
+    return stats, writer.records
+
+
+def _made_scenes(specs: list, writer: Any, jobs: int) -> Iterator[tuple[Any, dict]]:
+    """Make each scene into `writer`, yielding (spec, stats) in scene order. With jobs > 1, worker processes make
+    them (the files straight into the dataset folder) and `writer` streams their table records in scene order."""
+    from lptpipe.data.synth.scene import make_scene
+
+    if jobs == 1 or len(specs) < 2:
+        for spec in specs:
+            yield spec, make_scene(spec, writer)
+        return
+    context = multiprocessing.get_context("spawn")  # as the pipeline's workers: no state of this process inherited
+    with ProcessPoolExecutor(max_workers=min(jobs, len(specs)), mp_context=context) as pool:
+        futures = [pool.submit(_make_scene_in_worker, spec, writer.root, writer.version) for spec in specs]
+        try:
+            for spec, future in zip(specs, futures, strict=True):
+                stats, records = future.result()
+                writer.replay(records)
+                yield spec, stats
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+
 def make_dataset(
     out: Path,
     *,
@@ -97,6 +132,7 @@ def make_dataset(
     sweeps: bool = False,
     overwrite: bool = False,
     progress: Callable[[str, dict], None] | None = None,
+    jobs: int = 1,
 ) -> Path:
     """Write a synthetic nuScenes dataset of `version` under `out` and return the dataroot (= out).
 
@@ -104,10 +140,11 @@ def make_dataset(
     keyframes: 2 Hz keyframes per scene (1..400; real scenes have about 40); traffic: sparse, normal or
     dense; sweeps: also write the 9 non-key 20 Hz scans between keyframes; overwrite: replace an
     earlier synthetic dataset of the same version in `out`. progress(scene_name, stats) is called after
-    each scene.
+    each scene, in scene order. jobs: scenes made at once, in worker processes; the dataset is the same byte
+    for byte whatever the number.
     """
     from lptpipe.data.synth import naming
-    from lptpipe.data.synth.scene import SceneSpec, make_scene
+    from lptpipe.data.synth.scene import SceneSpec
     from lptpipe.data.synth.writer import DatasetWriter
 
     given, out = Path(out), Path(out).resolve()  # "." and symlinks: the temporary folder goes beside the real one
@@ -115,6 +152,8 @@ def make_dataset(
         raise ConfigError(f"unknown traffic {traffic!r}; choose one of {', '.join(TRAFFIC)}")
     if not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError(f"jobs must be a positive integer, got {jobs!r}")
     if not 1 <= keyframes <= MAX_KEYFRAMES:
         raise ConfigError(f"keyframes must be between 1 and {MAX_KEYFRAMES}, got {keyframes}")
     names = naming.scene_names(version, scenes)
@@ -125,17 +164,15 @@ def make_dataset(
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
     except OSError as e:
         raise DatasetError(out.parent, f"cannot create the dataset folder here ({e.strerror})") from e
+    specs = [SceneSpec(name=name, seed=seed, keyframes=keyframes, traffic=traffic, sweeps=sweeps, labelled=labelled)
+             for name in names]
     try:
         writer = DatasetWriter(tmp, version, labelled)
         try:
-            for name in names:
-                spec = SceneSpec(
-                    name=name, seed=seed, keyframes=keyframes, traffic=traffic, sweeps=sweeps, labelled=labelled
-                )
-                stats = make_scene(spec, writer)
-                log.info("%s: %s", name, stats)
+            for spec, stats in _made_scenes(specs, writer, jobs):
+                log.info("%s: %s", spec.name, stats)
                 if progress is not None:
-                    progress(name, stats)
+                    progress(spec.name, stats)
             writer.finish()
         finally:
             writer.close()

@@ -145,6 +145,11 @@ class DatasetWriter:
     )
 
     def __init__(self, root: Path, version: str, labelled: bool) -> None:
+        self._init_files(root, version, labelled)
+        names = [n for n in self.STREAMED if labelled or n not in ("lidarseg", "panoptic")]
+        self._tables = {n: _TableStream(root / version / f"{n}.json") for n in names}
+
+    def _init_files(self, root: Path, version: str, labelled: bool) -> None:
         self.root = root
         self.version = version
         self.labelled = labelled
@@ -156,11 +161,14 @@ class DatasetWriter:
         if labelled:
             for sub in (f"lidarseg/{version}", f"panoptic/{version}"):
                 (root / sub).mkdir(parents=True, exist_ok=True)
-        names = [n for n in self.STREAMED if labelled or n not in ("lidarseg", "panoptic")]
-        self._tables = {n: _TableStream(root / version / f"{n}.json") for n in names}
 
     def add(self, table: str, record: dict[str, Any]) -> None:
         self._tables[table].add(record)
+
+    def replay(self, records: list[tuple[str, dict[str, Any]]]) -> None:
+        """Stream the table records a RecordingWriter kept, in their order."""
+        for table, record in records:
+            self.add(table, record)
 
     def scan_filename(self, logfile: str, timestamp: int, key: bool) -> str:
         folder = "samples" if key else "sweeps"
@@ -195,3 +203,22 @@ class DatasetWriter:
             table_dir / "sensor.json", [{"token": self.sensor_token, "channel": "LIDAR_TOP", "modality": "lidar"}]
         )
         self.close()
+
+
+class RecordingWriter(DatasetWriter):
+    """What a worker process of a parallel synth writes one scene with: its files go into the dataset folder
+    itself (every scene's file names are its own), its table records are kept in order, for the parent's
+    DatasetWriter to replay. Scenes replayed in their order give the tables a sequential run writes."""
+
+    def __init__(self, root: Path, version: str, labelled: bool) -> None:
+        self._init_files(root, version, labelled)
+        self.records: list[tuple[str, dict[str, Any]]] = []
+
+    def add(self, table: str, record: dict[str, Any]) -> None:
+        self.records.append((table, record))
+
+    def close(self) -> None:
+        pass  # no tables of its own
+
+    def finish(self) -> None:
+        raise TypeError("a RecordingWriter writes no tables: its parent's DatasetWriter replays its records")
