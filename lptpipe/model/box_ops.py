@@ -14,6 +14,13 @@ import torch
 _UNION_EPS = 1e-6
 
 
+def box_dtype(feature_dtype: torch.dtype) -> torch.dtype:
+    """The dtype boxes are kept in beside features of feature_dtype: float32 at least. Under bf16 autocast the
+    features are bf16, which holds a coordinate of about 1000 only to within 4 pixels (8 bits of mantissa), coarser
+    than a pedestrian at the lite input size (about 4 x 4 px); float64 features keep float64 boxes."""
+    return torch.promote_types(feature_dtype, torch.float32)
+
+
 def box_area(boxes: torch.Tensor) -> torch.Tensor:
     """(N,) areas; a box with x2 < x1 or y2 < y1 has area 0."""
     return (boxes[:, 2] - boxes[:, 0]).clamp(min=0) * (boxes[:, 3] - boxes[:, 1]).clamp(min=0)

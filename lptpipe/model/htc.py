@@ -30,7 +30,7 @@ from torch import nn
 
 from lptpipe.model.box_coder import BoxCoder
 from lptpipe.model.box_head import Shared2FCBoxHead
-from lptpipe.model.box_ops import box_iou, boxes_to_rois
+from lptpipe.model.box_ops import box_dtype, box_iou, boxes_to_rois
 from lptpipe.model.mask_head import HTCMaskHead
 from lptpipe.model.matcher import MaxIoUMatcher
 from lptpipe.model.nms import batched_nms
@@ -188,7 +188,7 @@ class HybridTaskCascade(nn.Module):
             if semantic_feature is None:
                 raise ValueError("this cascade has semantic feedback: pass the semantic head's stride-4 feature")
             projected = self.semantic_feedback.project(semantic_feature)
-        proposals = [p.detach().to(levels[0].dtype) for p in proposals]
+        proposals = [p.detach().to(box_dtype(levels[0].dtype)) for p in proposals]
         if self.training:
             _check_targets(targets, batch, image_size)
             return self._losses(levels, proposals, projected, image_size, targets)
@@ -251,8 +251,7 @@ class HybridTaskCascade(nn.Module):
         image_size: tuple[int, int],
         targets: Sequence[Mapping[str, torch.Tensor]],
     ) -> dict[str, torch.Tensor]:
-        dtype = levels[0].dtype
-        gt_boxes = [t["boxes"].to(dtype) for t in targets]
+        gt_boxes = [t["boxes"].to(box_dtype(levels[0].dtype)) for t in targets]
         gt_labels = [t["labels"].long() for t in targets]
         gt_masks = [t["masks"] for t in targets]
         if all(b.shape[0] == 0 for b in gt_boxes):

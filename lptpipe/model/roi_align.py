@@ -23,7 +23,7 @@ from torch import nn
 
 try:  # pragma: no cover - depends on the environment
     from torchvision.ops import roi_align as _torchvision_roi_align
-except ImportError:  # torchvision is optional
+except (ImportError, RuntimeError, OSError):  # optional; a torchvision built for another torch fails with RuntimeError
     _torchvision_roi_align = None
 
 # Bounds the sampled temporary (channels x RoIs x samples) of the plain-torch path to about 16 MB.
@@ -115,10 +115,14 @@ def roi_align_torch(
     out_h, out_w = _pair(output_size)
     channels = features.shape[1]
     num_rois = rois.shape[0]
+    given = features.dtype
+    # Sampled in float32 at least, as torchvision's kernel does under autocast: bf16 holds an x of about 1000 only to
+    # within 4 pixels.
+    coord_dtype = torch.promote_types(given, torch.float32)
+    features = features.to(coord_dtype)
     output = features.new_zeros((num_rois, channels, out_h, out_w))
     if num_rois == 0:
-        return output
-    coord_dtype = torch.float64 if features.dtype == torch.float64 else torch.float32
+        return output.to(given)
     coords = rois[:, 1:].to(coord_dtype) * spatial_scale - (0.5 if aligned else 0.0)
     image_index = rois[:, 0].long()
     x1, y1, x2, y2 = coords.unbind(dim=1)
@@ -150,7 +154,7 @@ def roi_align_torch(
                 output[chunk] = _align_one_grid(
                     one_image, y1[chunk], x1[chunk], bin_h[chunk], bin_w[chunk], grid, (out_h, out_w)
                 )
-    return output
+    return output.to(given)
 
 
 def roi_align(
@@ -165,9 +169,10 @@ def roi_align(
     if _torchvision_roi_align is None:
         return roi_align_torch(features, rois, output_size, spatial_scale, sampling_ratio, aligned)
     _check(features, rois)
+    compute = torch.promote_types(features.dtype, torch.float32)  # never the boxes in bf16 (roi_align_torch)
     return _torchvision_roi_align(
-        features, rois.to(features.dtype), _pair(output_size), float(spatial_scale), int(sampling_ratio), aligned
-    )
+        features.to(compute), rois.to(compute), _pair(output_size), float(spatial_scale), int(sampling_ratio), aligned
+    ).to(features.dtype)
 
 
 def map_rois_to_levels(rois: torch.Tensor, num_levels: int, finest_scale: float = 56.0) -> torch.Tensor:

@@ -17,7 +17,7 @@ from torch import nn
 
 from lptpipe.model.anchor_utils import AnchorGenerator
 from lptpipe.model.box_coder import BoxCoder
-from lptpipe.model.box_ops import box_iou, remove_small_boxes
+from lptpipe.model.box_ops import box_dtype, box_iou, remove_small_boxes
 from lptpipe.model.matcher import MaxIoUMatcher
 from lptpipe.model.nms import batched_nms
 from lptpipe.model.roi_align import as_feature_list
@@ -129,7 +129,7 @@ class RegionProposalNetwork(nn.Module):
         batch = levels[0].shape[0]
         objectness, deltas = self.head(levels)
         anchors = self.anchor_generator.grid_anchors(
-            [f.shape[-2:] for f in levels], dtype=levels[0].dtype, device=levels[0].device
+            [f.shape[-2:] for f in levels], dtype=box_dtype(levels[0].dtype), device=levels[0].device
         )
         # (B, H, W, A) order matches the anchors' location-major, anchor-minor order.
         objectness = [o.permute(0, 2, 3, 1).reshape(batch, -1) for o in objectness]
