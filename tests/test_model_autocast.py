@@ -79,3 +79,4 @@ def test_detections_under_bf16_autocast_are_float32_and_agree_with_fp32(batch):
             mixed = model(images[:1])[0]
     assert mixed.instance_score.dtype == torch.float32
     assert float((mixed.semantic == full.semantic).float().mean()) > 0.97
+

@@ -332,3 +332,31 @@ def test_anchor_shapes_and_layout():
     assert torch.allclose(levels[1][(1 * 3 + 2) * 3 + 1], t([16 - 32, 8 - 32, 16 + 32, 8 + 32]))
     with pytest.raises(ValueError):
         gen.grid_anchors([(3, 5)])
+
+
+def test_a_torchvision_that_does_not_fit_this_torch_leaves_the_plain_torch_ops(monkeypatch):
+    # PyPI's torchvision beside another torch build fails at import with RuntimeError ("operator torchvision::nms
+    # does not exist"), not ImportError: lptpipe must still import and use its own ops.
+    import importlib
+    import sys
+    import types
+
+    from lptpipe.model import nms as nms_module
+
+    def broken(name):
+        raise RuntimeError("operator torchvision::nms does not exist")
+
+    fake = types.ModuleType("torchvision.ops")
+    fake.__getattr__ = broken
+    monkeypatch.setitem(sys.modules, "torchvision", types.ModuleType("torchvision"))
+    monkeypatch.setitem(sys.modules, "torchvision.ops", fake)
+    try:
+        for module in (nms_module, roi_align_module):
+            importlib.reload(module)
+        assert not nms_module.has_torchvision_nms() and not roi_align_module.has_torchvision_roi_align()
+        boxes = torch.tensor([[0.0, 0.0, 2.0, 2.0], [0.0, 0.0, 2.0, 2.1], [5.0, 5.0, 6.0, 6.0]])
+        assert nms_module.nms(boxes, torch.tensor([0.9, 0.8, 0.7]), 0.5).tolist() == [0, 2]
+    finally:
+        monkeypatch.undo()
+        for module in (nms_module, roi_align_module):
+            importlib.reload(module)

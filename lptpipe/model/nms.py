@@ -18,7 +18,7 @@ from lptpipe.model.box_ops import box_iou
 
 try:  # pragma: no cover - depends on the environment
     from torchvision.ops import nms as _torchvision_nms
-except ImportError:  # torchvision is optional
+except (ImportError, RuntimeError, OSError):  # optional; a torchvision built for another torch fails with RuntimeError
     _torchvision_nms = None
 
 # Row chunk for the IoU matrix: bounds the float temporary to CHUNK x N.
