@@ -17,8 +17,8 @@
 # model on synthetic mini_val as benchmarks/RESULTS.md scores the shipped one.
 #
 #   device run: OUT=$OUT benchmarks/gpu_session.sh            (timeout_s 600; the default budget leaves a margin)
-#   here, a rehearsal on the CPU: DEVICE=cpu BATCH=2 SCENES=4 BUDGET_S=240 PROBE_ITERS=3 OUT=/tmp/gpu-out \
-#       benchmarks/gpu_session.sh
+#   here, a rehearsal on the CPU (about 3 minutes; benchmarks/RESULTS.md): DEVICE=cpu BATCH=2 SCENES=4 BUDGET_S=200 \
+#       PROBE_ITERS=4 MIN_ITERS=5 WORKERS=1 THREADS=1 PYTHON=python OUT=/tmp/gpu-out benchmarks/gpu_session.sh
 #
 # Environment (defaults in brackets):
 #   OUT (required)           the folder whose files come back (the device tool's $OUT)
@@ -33,7 +33,8 @@
 #   FROM [the shipped model] the model the cycle starts from (--init-from: weights and input normalisation)
 #   SEED [30]                the cycle's data order (the shipped model's cycles used 1 to 16)
 #   SETS [model.rpn.pos_iou_thresh=0.5]   the cycle's --set overrides, KEY=VALUE+KEY=VALUE
-#   PROBE_ITERS [30]         steps timed before the cycle's length is chosen
+#   PROBE_ITERS [60]         steps timed before the cycle's length is chosen (the loaders' read-ahead of 2 batches
+#                            each serves the first ones faster than they are made: only the last half counts)
 #   MIN_ITERS [300]          fewer iterations than this in the time left: stop without training (rehearsals: lower)
 #   RESERVE_S [40]           seconds kept back for writing the model and OUT
 set -euo pipefail
@@ -55,7 +56,7 @@ THREADS=${THREADS:-2}
 FROM=${FROM:-lptpipe/assets/efficientlpt-lite.safetensors}
 SEED=${SEED:-30}
 SETS=${SETS-model.rpn.pos_iou_thresh=0.5}
-PROBE_ITERS=${PROBE_ITERS:-30}
+PROBE_ITERS=${PROBE_ITERS:-60}
 RESERVE_S=${RESERVE_S:-40}
 PYTHON=${PYTHON:-python3}
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
@@ -102,8 +103,8 @@ train_cycle() {
     --set "training.lr_steps=[$((steps_of * 64 / 100)),$((steps_of * 88 / 100))]" "${set_args[@]}" --quiet "$@"
 }
 
-# 3a. The probe: how long a step takes here (its first third, which waits for the loaders, left out), and what
-# starting a training process costs beyond its steps.
+# 3a. The probe: how long a step takes here (its last half: the first steps wait for the loaders, then take what
+# they read ahead), and what starting a training process costs beyond its steps.
 rm -rf "$WORK/probe"
 probe_start=$(date +%s)
 train_cycle "$WORK/probe" "$PROBE_ITERS" 1000 --init-from "$FROM" --checkpoint-every "$PROBE_ITERS" > "$WORK/probe.log"
@@ -111,12 +112,13 @@ probe_s=$(($(date +%s) - probe_start))
 read -r step_s startup_s < <("$PYTHON" - "$WORK/probe/log.jsonl" "$probe_s" <<'EOF'
 import json, statistics, sys
 times = [json.loads(line)["time"] for line in open(sys.argv[1])]
-steady = times[len(times) // 3:] or times
+steady = times[len(times) // 2:] or times
 print(f"{statistics.median(steady):.4f} {max(0, round(int(sys.argv[2]) - sum(times)))}")
 EOF
 )
 left=$((BUDGET_S - $(elapsed) - RESERVE_S - startup_s))
-ITERS=$("$PYTHON" -c "import sys; print(max(0, int(int(sys.argv[1]) / float(sys.argv[2]))))" "$left" "$step_s")
+# 10 % kept back: a cycle that outruns the budget is stopped before its lr steps anneal it.
+ITERS=$("$PYTHON" -c "import sys; print(max(0, int(0.9 * int(sys.argv[1]) / float(sys.argv[2]))))" "$left" "$step_s")
 say "a step takes ${step_s} s, a start ${startup_s} s; ${left} s left for steps: ${ITERS} iterations of batch ${BATCH}"
 if [ "$ITERS" -lt "${MIN_ITERS:-300}" ]; then
   echo "fewer than ${MIN_ITERS:-300} iterations fit (the warm-up alone is 200): nothing trained" >&2

@@ -24,7 +24,9 @@ def demo(
     seed: Annotated[
         int, typer.Option("--seed", min=0, help="Seed of the synthetic dataset (the shipped model never saw 0).")
     ] = 0,
-    jobs: Annotated[int, typer.Option("--jobs", min=1, help="Scenes processed in parallel.")] = 2,
+    jobs: Annotated[
+        int, typer.Option("--jobs", min=1, help="Scenes made (synthetic dataset) and processed in parallel.")
+    ] = 2,
     set_: Annotated[
         list[str] | None,
         typer.Option(
@@ -80,7 +82,7 @@ def demo(
         typer.echo(
             f"dataset: making a synthetic {version} dataset in {data} (seed {seed}, {keyframes} keyframes)", err=True
         )
-        make_dataset(data, version=version, seed=seed, keyframes=keyframes)
+        make_dataset(data, version=version, seed=seed, keyframes=keyframes, jobs=jobs)
     reader = NuScenesReader(data, version)
     scenes = reader.whole_split_scene_names(split)  # the submission and the score need all of mini_val
     settings = dataclasses.replace(settings, scenes=tuple(scenes))
