@@ -21,6 +21,8 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import nn
 
+from lptpipe.model.box_ops import box_dtype
+
 try:  # pragma: no cover - depends on the environment
     from torchvision.ops import roi_align as _torchvision_roi_align
 except (ImportError, RuntimeError, OSError):  # optional; a torchvision built for another torch fails with RuntimeError
@@ -116,9 +118,8 @@ def roi_align_torch(
     channels = features.shape[1]
     num_rois = rois.shape[0]
     given = features.dtype
-    # Sampled in float32 at least, as torchvision's kernel does under autocast: bf16 holds an x of about 1000 only to
-    # within 4 pixels.
-    coord_dtype = torch.promote_types(given, torch.float32)
+    # Sampled at the box as given, as torchvision's kernel does under autocast (box_dtype: bf16 would move it).
+    coord_dtype = box_dtype(given)
     features = features.to(coord_dtype)
     output = features.new_zeros((num_rois, channels, out_h, out_w))
     if num_rois == 0:
@@ -169,7 +170,7 @@ def roi_align(
     if _torchvision_roi_align is None:
         return roi_align_torch(features, rois, output_size, spatial_scale, sampling_ratio, aligned)
     _check(features, rois)
-    compute = torch.promote_types(features.dtype, torch.float32)  # never the boxes in bf16 (roi_align_torch)
+    compute = box_dtype(features.dtype)
     return _torchvision_roi_align(
         features.to(compute), rois.to(compute), _pair(output_size), float(spatial_scale), int(sampling_ratio), aligned
     ).to(features.dtype)
