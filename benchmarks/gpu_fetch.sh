@@ -12,13 +12,19 @@
 # (INSTALL=1 in benchmarks/train_default.sh's step 3 does the checks; copy it to lptpipe/assets/ and rerun
 # benchmarks/record_shipped_metrics.py).
 #
-# Environment: WORK [/tmp/lptpipe-gpu-fetch], JOBS [2] (scenes scored at once), PYTHON [python].
+# Then (HELDOUT=1, the default) the held-out loss of both models, the measure benchmarks/RESULTS.md ranks checkpoints
+# by ("Weight averaging": 120 triplets of the training world's val split; the shipped model's is 2.643), on the
+# training world gpu_session.sh made there, made again here (the same bytes) on the first call.
+#
+# Environment: WORK [/tmp/lptpipe-gpu-fetch], JOBS [2] (scenes made and scored at once), HELDOUT [1],
+# PYTHON [python].
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FILES_AT=${1:?usage: benchmarks/gpu_fetch.sh FILES_AT [NAME]}
 NAME=${2:-gpu-$(date +%Y%m%d-%H%M%S)}
 WORK=${WORK:-/tmp/lptpipe-gpu-fetch}
 JOBS=${JOBS:-2}
+HELDOUT=${HELDOUT:-1}
 PYTHON=${PYTHON:-python}
 lptpipe() { "$PYTHON" -m lptpipe.cli "$@"; }
 mkdir -p "$WORK"
@@ -75,3 +81,11 @@ lptpipe eval --work "$WORK/eval-$NAME" --split mini_val --out "$WORK/metrics-$NA
 "$PYTHON" -c "import json, sys; t = json.load(open(sys.argv[1]))['tracking']['all']; \
 print('mini_val, the setting + gate: PAT %.4f PQ %.3f TQ %.3f LSTQ %.3f (the shipped model: PAT 0.5039)' \
 % (t['PAT'], t['PQ'], t['TQ'], t['LSTQ']))" "$WORK/metrics-$NAME.json"
+
+if [ "$HELDOUT" = 1 ]; then
+  if [ ! -d "$WORK/trainval/v1.0-trainval" ]; then
+    lptpipe synth --out "$WORK/trainval" --version v1.0-trainval --scenes 100 --seed 7 --jobs "$JOBS" > /dev/null
+  fi
+  "$PYTHON" benchmarks/heldout_loss.py --data "$WORK/trainval" --triplets 120 --threads "$JOBS" \
+    lptpipe/assets/efficientlpt-lite.safetensors "$MODEL"
+fi

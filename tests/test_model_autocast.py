@@ -45,9 +45,10 @@ def batch(mini_reader):
     model = load_checkpoint(DEFAULT_CHECKPOINT)
     project = _pipeline_sections()["project"]
     projection = ProjectionParams(**{k: project[k] for k in ("height", "width", "fov_up_deg", "fov_down_deg")})
-    dataset = TripletDataset(mini_reader, split_samples(mini_reader, "mini_train")[:2], projection, 3,
+    # A triplet of the last mini_train scene, where the first keyframes of a scene hold all its showcase objects.
+    dataset = TripletDataset(mini_reader, split_samples(mini_reader, "mini_train")[2:3], projection, 3,
                              model.input_size, normalisation=model.normalisation)
-    return model, collate([dataset[0], dataset[1]])
+    return model, collate([dataset[0]])
 
 
 def test_a_training_step_under_bf16_autocast_gives_the_losses_of_fp32(batch):
