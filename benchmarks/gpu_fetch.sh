@@ -14,9 +14,9 @@
 #
 # Then (HELDOUT=1, the default) the held-out loss of the shipped model and the new one in the same run, the measure
 # benchmarks/RESULTS.md ranks checkpoints by ("Weight averaging": 120 triplets of the training world's val split),
-# on the training world gpu_session.sh made there, made again here (the same bytes) on the first call. Compare the
-# two lines with each other: the shipped model's figure moves with the machine (2.643 in RESULTS, 2.648 on an
-# AVX2-only one).
+# on the training world gpu_session.sh made there, made again here by the same command on the first call. Compare
+# the two lines with each other: the figures move with the machine (the shipped model's: 2.643 in RESULTS, 2.648 on
+# an AVX2-only one).
 #
 # Environment: WORK [/tmp/lptpipe-gpu-fetch], JOBS [2] (scenes made and scored at once), HELDOUT [1],
 # PYTHON [python].
