@@ -64,6 +64,17 @@ lptpipe() { "$PYTHON" -m lptpipe.cli "$@"; }
 elapsed() { echo $(($(date +%s) - started)); }
 say() { echo "[$(elapsed) s] $*"; }
 mkdir -p "$WORK" "$OUT"
+# Whatever happens, the commands' output comes back in one file (the tool brings back 8 files at most), and a
+# failure shows its end.
+collect_logs() {
+  local status=$?
+  cat "$WORK"/synth.log "$WORK"/probe.log "$WORK"/cycle.log "$WORK"/finish.log > "$OUT/session.log" 2>/dev/null || true
+  if [ "$status" != 0 ]; then
+    echo "[$(elapsed) s] failed (exit $status); the end of the commands' output:" >&2
+    tail -n 20 "$OUT/session.log" >&2
+  fi
+}
+trap collect_logs EXIT
 
 # 1. What this machine has.
 "$PYTHON" - "$DEVICE" <<'EOF'
@@ -91,8 +102,9 @@ if [ ! -d "$WORK/trainval/v1.0-trainval" ]; then
 fi
 say "training world ready"
 
-# train_cycle RUN ITERS STEPS_OF [extra...]: one cycle (extra: --init-from FROM, or --resume), its lr steps at 64 % and 88 % of STEPS_OF (the
-# planned length: a cycle ended early keeps its schedule). LIMIT, where set, is the command's time limit.
+# train_cycle RUN ITERS STEPS_OF [extra...]: one cycle (extra: --init-from FROM, or --resume), its lr steps at 64 %
+# and 88 % of STEPS_OF (the planned length: a cycle ended early keeps its schedule). LIMIT, where set, is the
+# command's time limit.
 LIMIT=()
 train_cycle() {
   local run=$1 iters=$2 steps_of=$3
@@ -105,9 +117,10 @@ train_cycle() {
 
 # 3a. The probe: how long a step takes here (its last half: the first steps wait for the loaders, then take what
 # they read ahead), and what starting a training process costs beyond its steps.
-rm -rf "$WORK/probe"
+rm -rf "$WORK/probe" "$WORK"/probe.log "$WORK"/cycle.log "$WORK"/finish.log
 probe_start=$(date +%s)
-train_cycle "$WORK/probe" "$PROBE_ITERS" 1000 --init-from "$FROM" --checkpoint-every "$PROBE_ITERS" > "$WORK/probe.log"
+train_cycle "$WORK/probe" "$PROBE_ITERS" 1000 --init-from "$FROM" --checkpoint-every "$PROBE_ITERS" \
+  > "$WORK/probe.log" 2>&1
 probe_s=$(($(date +%s) - probe_start))
 read -r step_s startup_s < <("$PYTHON" - "$WORK/probe/log.jsonl" "$probe_s" <<'EOF'
 import json, statistics, sys
@@ -149,5 +162,4 @@ rm -f "$OUT"/model.safetensors.part-*
 split -b 15M -d "$MODEL" "$OUT/model.safetensors.part-"
 (cd "$(dirname "$MODEL")" && sha256sum model.safetensors) > "$OUT/model.safetensors.sha256"
 cp "$RUN/run.json" "$RUN/log.jsonl" "$OUT/"
-cat "$WORK/probe.log" "$WORK/cycle.log" > "$OUT/session.log" 2>/dev/null || true
 say "model of ${ITERS} iterations in $OUT: $(ls "$OUT" | tr '\n' ' ')"
