@@ -12,7 +12,7 @@
 #      should the steps run slower than the probe said, the cycle is stopped before the budget ends and its last
 #      checkpoint becomes the model (`lptpipe train --resume --iters` at that checkpoint's iteration);
 #   4. puts in OUT the model in parts of 15 MiB with its sha256, the run's run.json and log.jsonl, and the
-#      training commands' output (session.log): 7 files, within the tool's 8.
+#      training commands' output (session.log): 6 files, within the tool's 8.
 # Then, on the development machine: benchmarks/gpu_fetch.sh FILES_AT joins and checks the parts and scores the
 # model on synthetic mini_val as benchmarks/RESULTS.md scores the shipped one.
 #
