@@ -45,23 +45,36 @@ class FolderLock:
         return LptpipeError(f"{self.path.parent} is in use by another lptpipe process (pid {holder.get('pid')}); "
                             f"lock file {self.path}")
 
+    def _open(self) -> int:
+        return os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+
+    def _holder(self) -> dict[str, Any]:
+        return _read_holder(self.path) or {}
+
+    def _record(self, fd: int) -> None:
+        """Who holds it, for the second process's message; emptied again by _clear."""
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "started": utc_now()}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+
+    def _clear(self, fd: int) -> None:
+        os.ftruncate(fd, 0)
+
     def acquire(self) -> None:
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = self._open()
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise self.locked_error(_read_holder(self.path) or {}) from None
-        info = {"pid": os.getpid(), "host": socket.gethostname(), "started": utc_now()}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(info).encode(), 0)
+            raise self.locked_error(self._holder()) from None
+        self._record(fd)
         self._fd = fd
 
     def release(self) -> None:
         if self._fd is None:
             return
         try:
-            os.ftruncate(self._fd, 0)
+            self._clear(self._fd)
             fcntl.flock(self._fd, fcntl.LOCK_UN)
         finally:
             os.close(self._fd)
@@ -75,36 +88,30 @@ class FolderLock:
         self.release()
 
 
-class FolderItselfLock:
-    """`with FolderItselfLock(folder, what):` flock on the folder's own inode, non-blocking, or a LptpipeError that
-    says `what` holds it. Nothing is written into the folder, so its contents stay exactly what is delivered; the
-    price is that the error cannot name the holder's pid."""
+class FolderItselfLock(FolderLock):
+    """`with FolderItselfLock(folder, what):` a FolderLock on the folder's own inode rather than a file in it, or a
+    LptpipeError that says `what` holds it. Nothing is written into the folder, so its contents stay exactly what
+    is delivered; the price is that the error cannot name the holder's pid."""
 
     def __init__(self, folder: Path, what: str) -> None:
+        super().__init__(folder)
         self.folder = Path(folder)
         self.what = what
-        self._fd: int | None = None
 
-    def acquire(self) -> None:
-        fd = os.open(self.folder, os.O_RDONLY | os.O_DIRECTORY)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise LptpipeError(f"{self.folder} is in use: {self.what} is writing it now; wait for it to end") from None
-        self._fd = fd
+    def locked_error(self, holder: dict[str, Any]) -> Exception:
+        return LptpipeError(f"{self.folder} is in use: {self.what} is writing it now; wait for it to end")
 
-    def release(self) -> None:
-        if self._fd is not None:
-            fd, self._fd = self._fd, None
-            os.close(fd)  # closing the last descriptor of the open file drops the flock
+    def _open(self) -> int:
+        return os.open(self.folder, os.O_RDONLY | os.O_DIRECTORY)
 
-    def __enter__(self) -> FolderItselfLock:
-        self.acquire()
-        return self
+    def _holder(self) -> dict[str, Any]:
+        return {}
 
-    def __exit__(self, *exc: object) -> None:
-        self.release()
+    def _record(self, fd: int) -> None:
+        pass
+
+    def _clear(self, fd: int) -> None:
+        pass
 
 
 class SceneLock(FolderLock):
