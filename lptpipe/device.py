@@ -1,10 +1,22 @@
-"""Whether this machine has the torch device a setting names: one check for training and inference."""
+"""The torch device a setting names, and whether this machine has it: one parse and one check for training and
+inference."""
 
 from __future__ import annotations
 
 import torch
 
 from lptpipe.errors import ConfigError
+
+
+def parse_torch_device(spec: str, expected: str) -> torch.device:
+    """`spec` as a torch device of type cpu or cuda, else a ConfigError "<expected>, got <spec>"."""
+    try:
+        parsed = torch.device(spec)
+    except (RuntimeError, TypeError) as e:
+        raise ConfigError(f"{expected}, got {spec!r} ({e})") from None
+    if parsed.type not in ("cpu", "cuda"):
+        raise ConfigError(f"{expected}, got {spec!r}")
+    return parsed
 
 
 def usable_device(device: torch.device, setting: str) -> torch.device:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 import lptpipe
-from lptpipe.device import usable_device
+from lptpipe.device import parse_torch_device, usable_device
 from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.panoptic import PanopticImage
@@ -92,12 +92,7 @@ def check_checkpoint_fits(path: str | Path | None, params: Mapping[str, Mapping[
 def parse_device(device: str, autocast: bool) -> torch.device:
     """infer.device parsed; ConfigError for an unknown device, or autocast on the CPU. Whether this machine
     has the device is check_device's question (a run made on a GPU still resumes its CPU stages elsewhere)."""
-    try:
-        parsed = torch.device(device)
-    except (RuntimeError, TypeError) as e:
-        raise ConfigError(f"infer.device must be 'cpu' or 'cuda', got {device!r} ({e})") from None
-    if parsed.type not in ("cpu", "cuda"):
-        raise ConfigError(f"infer.device must be 'cpu' or 'cuda', got {device!r}")
+    parsed = parse_torch_device(device, "infer.device must be 'cpu' or 'cuda'")
     if autocast and parsed.type != "cuda":
         raise ConfigError(
             "infer.autocast = true needs infer.device = cuda: bf16 autocast runs on the GPU only (on the CPU it "

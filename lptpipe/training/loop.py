@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from lptpipe.device import usable_device
+from lptpipe.device import parse_torch_device, usable_device
 from lptpipe.errors import ConfigError, LptpipeError
 from lptpipe.training import checkpointing as ckpt
 from lptpipe.training.config import TrainingConfig
@@ -78,13 +78,7 @@ def find_backbone(model: torch.nn.Module) -> torch.nn.Module:
 
 
 def resolve_device(device: str) -> torch.device:
-    try:
-        parsed = torch.device(device)
-    except (RuntimeError, TypeError):
-        parsed = None
-    if parsed is None or parsed.type not in ("cpu", "cuda"):
-        raise ConfigError(f"--device must be cpu or cuda (or cuda:N), got {device!r}")
-    return usable_device(parsed, f"--device {device}")
+    return usable_device(parse_torch_device(device, "--device must be cpu or cuda (or cuda:N)"), f"--device {device}")
 
 
 def amp_dtype(training: TrainingConfig, device: torch.device) -> torch.dtype | None:
