@@ -31,46 +31,12 @@ PYTHON=${PYTHON:-python}
 lptpipe() { "$PYTHON" -m lptpipe.cli "$@"; }
 mkdir -p "$WORK"
 
-parts=("$FILES_AT"/model.safetensors.part-*)
-if [ ! -f "${parts[0]}" ] || [ ! -f "$FILES_AT/model.safetensors.sha256" ]; then
-  echo "$FILES_AT: no model.safetensors.part-* and model.safetensors.sha256 (what gpu_session.sh writes)" >&2
-  exit 2
-fi
 MODEL="$WORK/$NAME.safetensors"
-cat "${parts[@]}" > "$MODEL.tmp"
-expected=$(cut -d' ' -f1 "$FILES_AT/model.safetensors.sha256")
-found=$(sha256sum "$MODEL.tmp" | cut -d' ' -f1)
-if [ "$expected" != "$found" ]; then
-  rm -f "$MODEL.tmp"
-  echo "the joined parts' sha256 is $found, the GPU machine's $expected: a part is missing or damaged" >&2
-  exit 1
-fi
-mv "$MODEL.tmp" "$MODEL"
+benchmarks/model_parts.sh join "$FILES_AT" "$MODEL"
 for f in run.json log.jsonl session.log; do
   if [ -f "$FILES_AT/$f" ]; then cp "$FILES_AT/$f" "$WORK/$NAME.$f"; fi
 done
-echo "joined $MODEL (sha256 $found)"
-
-"$PYTHON" - "$MODEL" "$WORK/$NAME.log.jsonl" <<'EOF'
-import json, sys
-from pathlib import Path
-
-import torch
-
-from lptpipe.model.checkpoint import load_checkpoint
-
-model = load_checkpoint(sys.argv[1], device="cpu")
-with torch.no_grad():
-    model(torch.zeros(1, 5, *model.config.input_size))
-log = Path(sys.argv[2])
-if log.is_file():
-    entries = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-    head, tail = entries[:100], entries[-100:]
-    mean = lambda es: sum(e["loss"] for e in es) / len(es)  # noqa: E731
-    print(f"{len(entries)} iterations, {sum(e['time'] for e in entries) / 3600:.2f} h of step time, loss "
-          f"{mean(head):.3f} (first 100) -> {mean(tail):.3f} (last 100)")
-print(f"{sys.argv[1]}: loads and runs on the CPU")
-EOF
+"$PYTHON" benchmarks/check_model.py "$MODEL" --log "$WORK/$NAME.log.jsonl"
 
 if [ ! -d "$WORK/mini/v1.0-mini" ]; then
   lptpipe synth --out "$WORK/mini" --version v1.0-mini --seed 0 --jobs "$JOBS" > /dev/null

@@ -158,8 +158,6 @@ fi
 MODEL="$RUN/model.safetensors"
 
 # 4. What comes back: the model in parts under the 16 MiB limit (it is 16.8 MB), their whole's sha256, the log.
-rm -f "$OUT"/model.safetensors.part-*
-split -b 15M -d "$MODEL" "$OUT/model.safetensors.part-"
-(cd "$(dirname "$MODEL")" && sha256sum model.safetensors) > "$OUT/model.safetensors.sha256"
+benchmarks/model_parts.sh split "$MODEL" "$OUT"
 cp "$RUN/run.json" "$RUN/log.jsonl" "$OUT/"
 say "model of ${ITERS} iterations in $OUT: $(ls "$OUT" | tr '\n' ' ')"

@@ -170,24 +170,7 @@ for round in "${rounds[@]}"; do
 done
 
 # 3. The model must be at most 20 MB and load and run on the CPU.
-"$PYTHON" - "$MODEL" <<'EOF'
-import sys
-from pathlib import Path
-
-import torch
-
-from lptpipe.model.checkpoint import load_checkpoint
-
-path = Path(sys.argv[1])
-size = path.stat().st_size
-model = load_checkpoint(path, device="cpu")
-with torch.no_grad():
-    model(torch.zeros(1, 5, *model.config.input_size))
-print(f"{path}: {size / 1e6:.2f} MB, {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters, "
-      f"runs on the CPU; normalisation {model.normalisation.to_dict()}")
-if size > 20 * 1024 * 1024:
-    raise SystemExit(f"{path}: {size} bytes, over the 20 MB limit of the shipped model")
-EOF
+"$PYTHON" benchmarks/check_model.py "$MODEL"
 if [ "$INSTALL" = 1 ]; then
   mkdir -p "$(dirname "$ASSET")"
   cp "$MODEL" "$ASSET.tmp" && mv "$ASSET.tmp" "$ASSET"
@@ -207,11 +190,8 @@ lptpipe eval --work "$WORK/eval$SUFFIX" --split mini_val --out "$WORK/metrics$SU
 print('mini_val PAT %.3f PQ %.3f TQ %.3f LSTQ %.3f' % (t['PAT'], t['PQ'], t['TQ'], t['LSTQ']))" \
   "$WORK/metrics$SUFFIX.json"
 if [ -n "${OUT:-}" ]; then
-  # In parts: the device tool brings back no file of 16 MiB or more, and the model is 16.8 MB
-  # (benchmarks/gpu_fetch.sh joins and checks them).
-  rm -f "$OUT"/model.safetensors.part-*
-  split -b 15M -d "$MODEL" "$OUT/model.safetensors.part-"
-  (cd "$(dirname "$MODEL")" && sha256sum model.safetensors) > "$OUT/model.safetensors.sha256"
+  # In parts: the device tool brings back no file of 16 MiB or more (benchmarks/gpu_fetch.sh joins them).
+  benchmarks/model_parts.sh split "$MODEL" "$OUT"
   cp "$WORK/metrics$SUFFIX.json" "$OUT/"
   for f in run.json log.jsonl; do
     if [ -f "$(dirname "$MODEL")/$f" ]; then cp "$(dirname "$MODEL")/$f" "$OUT/"; fi
