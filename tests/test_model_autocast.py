@@ -12,8 +12,8 @@ from lptpipe.inference.model_backend import DEFAULT_CHECKPOINT
 from lptpipe.model import roi_align as roi_align_module
 from lptpipe.model.checkpoint import load_checkpoint
 from lptpipe.model.roi_align import MultiLevelRoIAlign, roi_align, roi_align_torch
+from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.training.data import TripletDataset, collate, split_samples
-from lptpipe.training.resolve import _pipeline_sections
 
 
 def test_roi_align_of_bf16_features_samples_at_the_float32_box():
@@ -43,8 +43,7 @@ def test_a_plain_torch_roi_align_is_used_where_torchvision_is_missing(monkeypatc
 @pytest.fixture(scope="module")
 def batch(mini_reader):
     model = load_checkpoint(DEFAULT_CHECKPOINT)
-    project = _pipeline_sections()["project"]
-    projection = ProjectionParams(**{k: project[k] for k in ("height", "width", "fov_up_deg", "fov_down_deg")})
+    projection = ProjectionParams.from_mapping(load_stage_defaults()["project"])
     # A triplet of the last mini_train scene, where the first keyframes of a scene hold all its showcase objects.
     dataset = TripletDataset(mini_reader, split_samples(mini_reader, "mini_train")[2:3], projection, 3,
                              model.input_size, normalisation=model.normalisation)
