@@ -1,12 +1,16 @@
 """Damaged work files under a real run (oracle backend, one 5-keyframe scene of the synthetic mini dataset):
 a truncated or replaced output, a corrupt page, a planning failure over a finished run, an unreadable
-manifest or scene dir. Each test breaks its own copy of one finished work dir."""
+manifest or scene dir, an output this process may not open. Each test breaks its own copy of one finished work
+dir."""
 
 from __future__ import annotations
 
+import ctypes
 import os
+import pickle
 import re
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -15,7 +19,7 @@ from conftest import cli
 from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.manifest import SceneManifest
-from lptpipe.pipeline.parquet_io import parquet_row_count
+from lptpipe.pipeline.parquet_io import RowGroupReader, parquet_row_count
 from stages import accumulate, project
 
 SCENE = "scene-0103"
@@ -159,3 +163,60 @@ def test_status_shows_an_unreadable_manifest_or_scene_dir_and_lists_the_other_sc
     code, out = cli("resume", "--work", work, "--quiet")
     assert code == 1 and f"{other}  (scene): {work / other}: is not a directory; move it away to run" in out, out
     assert f"{SCENE}  (scene): {manifest}: not valid JSON" in out and "Traceback" not in out, out
+
+
+def without_permission_bypass(call: Callable[[], object]) -> object:
+    """call() in a forked child that file permissions bind: as root (CI), the child first drops every capability,
+    CAP_DAC_OVERRIDE included, as an ordinary user never had them. Returns what call returned, or, if it raised,
+    the exception's type name and message (lptpipe's errors do not pickle)."""
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        try:
+            if os.geteuid() == 0:
+                class Header(ctypes.Structure):
+                    _fields_ = [("version", ctypes.c_uint32), ("pid", ctypes.c_int)]
+
+                class Sets(ctypes.Structure):
+                    _fields_ = [("effective", ctypes.c_uint32), ("permitted", ctypes.c_uint32),
+                                ("inheritable", ctypes.c_uint32)]
+
+                libc = ctypes.CDLL(None, use_errno=True)
+                if libc.capset(ctypes.byref(Header(0x20080522, 0)), (Sets * 2)()) != 0:  # _LINUX_CAPABILITY_VERSION_3
+                    raise OSError(ctypes.get_errno(), "capset")
+            try:
+                result: object = call()
+            except Exception as e:
+                result = (type(e).__name__, str(e))
+            os.write(write_end, pickle.dumps(result))
+        finally:
+            os._exit(0)
+    os.close(write_end)
+    with os.fdopen(read_end, "rb") as pipe:
+        data = pipe.read()
+    os.waitpid(pid, 0)
+    assert data, "the child process died before it answered"
+    return pickle.loads(data)
+
+
+def test_an_output_this_process_may_not_open_is_named_and_never_rebuilt(work):
+    scene_dir = work / SCENE
+    path = scene_dir / "project.parquet"
+    content, manifest = path.read_bytes(), (scene_dir / "manifest.json").read_bytes()
+    path.chmod(0)
+    try:
+        kind, error = without_permission_bypass(lambda: RowGroupReader(path, project.SCHEMA))
+        assert kind == WorkFileError.__name__, error
+        assert error.startswith(f"{path}: cannot be read ([Errno 13] ") and "Permission denied" in error, error
+        assert error.endswith("); fix its permissions, or those of the work dir, and run again"), error
+        code, out = without_permission_bypass(lambda: cli("status", "--work", work, "--fast"))
+        assert code == 0 and "1 scene(s) x 6 stage(s): 5 done, 1 unreadable" in out, out
+        assert f"  {SCENE}  project: unreadable: {path}: cannot be read (" in out and "(scene)" not in out, out
+        # Not damage: a resume stops on it, naming it, rather than rebuild over what may be good work.
+        code, out = without_permission_bypass(lambda: cli("resume", "--work", work, "--quiet"))
+        assert code == 1 and f"{SCENE}  (scene): {path}: cannot be read (" in out and "Traceback" not in out, out
+    finally:
+        path.chmod(0o644)
+    assert path.read_bytes() == content and (scene_dir / "manifest.json").read_bytes() == manifest
+    code, out = cli("resume", "--work", work, "--quiet")
+    assert code == 0 and "0 stage run(s), 6 up to date" in out, out

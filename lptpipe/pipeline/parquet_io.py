@@ -168,10 +168,19 @@ def _one_line(error: BaseException) -> str:
     return " ".join(str(error).split()) or type(error).__name__
 
 
+def access_error(path: Path, error: PermissionError) -> WorkFileError:
+    """The error for a file this process may not open. Its bytes may be intact, so it is not called corrupt and
+    is not rebuilt (a rebuild would replace work that may be good): the permissions are what to fix."""
+    return WorkFileError(path, f"cannot be read ({_one_line(error)}); fix its permissions, or those of the work "
+                               "dir, and run again")
+
+
 def corrupt_file_error(path: Path, error: BaseException, where: str = "") -> WorkFileError:
     """The error for a stage output pyarrow cannot read: names the file, the problem and the stage to rerun."""
     if isinstance(error, FileNotFoundError):
         return WorkFileError(path, "not found")
+    if isinstance(error, PermissionError):
+        return access_error(path, error)
     return WorkFileError(path, f"corrupt Parquet{where} ({_one_line(error)}); {rerun_hint(path)}")
 
 
@@ -259,9 +268,12 @@ def footer_problem(path: str | Path, rows: int | None) -> str | None:
 
     A truncated or overwritten file has no readable footer; a file with another row count is not the
     one the stage wrote. Bytes changed inside the pages pass: only reading the data (RowGroupReader, which
-    checks each page's CRC) finds those."""
+    checks each page's CRC) finds those. A file this process may not open is not judged: that raises
+    WorkFileError (access_error), since calling it damaged would have it rebuilt over what may be good work."""
     try:
         found = pq.read_metadata(path).num_rows
+    except PermissionError as e:
+        raise access_error(Path(path), e) from None
     except READ_ERRORS as e:
         return _one_line(e)
     if rows is not None and found != rows:

@@ -9,7 +9,9 @@
     running      the entry says running and the scene's lock holder is alive: another run is on it
     interrupted  the entry says running but nobody holds the scene: a run was killed there
     unreadable   the scene's manifest (or its dir) is not as lptpipe wrote it: every stage of that
-                 scene, with the problem as the detail; the other scenes are shown as usual
+                 scene, with the problem as the detail; the other scenes are shown as usual. Also one
+                 stage whose output this process may not open (permissions): not called missing, since
+                 its bytes may be good and a resume must not rebuild it
 Without stages and parameters, staleness cannot be computed and done means "done when it ran".
 """
 
@@ -52,6 +54,7 @@ NEVER_RAN = "never ran"  # the detail of a missing stage that has no entry: not 
 class StatusCell:
     state: str
     detail: str | None = None
+    scene_wide: bool = False  # the scene's problem (its manifest or dir), the same in each of its cells
 
     def describe(self) -> str:
         """'state (detail)', or the state alone: for messages that quote one cell."""
@@ -121,7 +124,10 @@ def stage_cell(
     output = scene_dir / record.output
     if not output.is_file():
         return StatusCell(CELL_MISSING, f"output {record.output} was deleted")
-    problem = footer_problem(output, record.rows)
+    try:
+        problem = footer_problem(output, record.rows)
+    except WorkFileError as e:
+        return StatusCell(CELL_UNREADABLE, str(e))
     if problem is not None:
         return StatusCell(CELL_MISSING, f"output {record.output} is damaged ({problem})")
     if plan is not None and stage is not None:
@@ -175,7 +181,7 @@ def work_status(
         manifest = manifests[scene]
         if isinstance(manifest, WorkFileError):
             for name in stage_names:
-                cells[(scene, name)] = StatusCell(CELL_UNREADABLE, str(manifest))
+                cells[(scene, name)] = StatusCell(CELL_UNREADABLE, str(manifest), scene_wide=True)
             continue
         holder = live_lock_holder(scene_dir) if scene_dir.is_dir() else None
         plan = plan_scene(graph, params, scene, resources, digests) if check else None
@@ -203,14 +209,14 @@ def render_status(table: StatusTable) -> str:
     details = []
     for scene in table.scenes:
         cells = [(stage, table.cell(scene, stage)) for stage in table.stages]
-        unreadable = [cell for _, cell in cells if cell.state == CELL_UNREADABLE]
-        if unreadable:
+        scene_wide = [cell for _, cell in cells if cell.scene_wide]
+        if scene_wide:
             # The same problem for every stage of the scene: said once.
-            details.append(f"  {scene}  (scene): {CELL_UNREADABLE}: {unreadable[0].detail}")
+            details.append(f"  {scene}  (scene): {CELL_UNREADABLE}: {scene_wide[0].detail}")
         details.extend(
             f"  {scene}  {stage}: {cell.state}: {cell.detail}"
             for stage, cell in cells
-            if cell.state not in (CELL_DONE, CELL_UNREADABLE) and cell.detail and cell.detail != NEVER_RAN
+            if cell.state != CELL_DONE and not cell.scene_wide and cell.detail and cell.detail != NEVER_RAN
         )
     if details:
         lines.append("not done:")
