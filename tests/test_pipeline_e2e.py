@@ -251,6 +251,10 @@ def test_submit_names_every_bad_argument_at_once(oracle_run, tmp_path):
     code, out = cli("submit", "--work", oracle_run, "--split", "mini_val", "--out", tmp_path / "r", "--task",
                     "tracking-lidar", "--meta", "use_lidar=maybe")
     assert code == 2 and "task must be one of" in out and "use_lidar" in out and not (tmp_path / "r").exists(), out
+    code, out = cli("submit", "--work", oracle_run, "--split", "mini_val", "--out", tmp_path / "r", "--meta",
+                    "use_lidar=false")
+    assert code == 2 and "use_lidar=false, but lptpipe's method reads the LiDAR" in out, out
+    assert not (tmp_path / "r").exists()
 
 
 def test_a_second_submit_into_a_folder_being_written_is_refused_and_writes_nothing(oracle_run, tmp_path):

@@ -101,9 +101,19 @@ def test_meta_defaults_and_overrides():
         "task": "tracking", "use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
         "use_external": False,
     }
-    flags = parse_meta_overrides(["use_camera=true", "use_map = YES", "use_lidar=0"])
-    assert flags == {"use_camera": True, "use_map": True, "use_lidar": False}
-    assert submission_meta("segmentation", flags)["use_lidar"] is False
+    flags = parse_meta_overrides(["use_camera=true", "use_map = YES", "use_lidar=1"])
+    assert flags == {"use_camera": True, "use_map": True, "use_lidar": True}
+    assert submission_meta("segmentation", flags) == {
+        "task": "segmentation", "use_camera": True, "use_lidar": True, "use_radar": False, "use_map": True,
+        "use_external": False,
+    }
+
+
+def test_meta_refuses_to_say_the_lidar_was_not_used():
+    flags = parse_meta_overrides(["use_lidar=0"])
+    assert flags == {"use_lidar": False}
+    with pytest.raises(ConfigError, match=r"use_lidar=false, but lptpipe's method reads the LiDAR"):
+        submission_meta("tracking", flags)
 
 
 def test_meta_override_errors_name_every_bad_item():

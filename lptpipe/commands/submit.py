@@ -42,7 +42,7 @@ def submit(
     the challenge forbids future data in both of its lidar tracks.
     """
     from lptpipe.data.nuscenes import NuScenesReader
-    from lptpipe.submission.layout import check_task, parse_meta_overrides
+    from lptpipe.submission.layout import check_task, parse_meta_overrides, submission_meta
     from lptpipe.submission.report import render_problems
     from lptpipe.workdir import (
         IncompleteRunError,
@@ -58,6 +58,11 @@ def submit(
         try:
             check()
         except ConfigError as e:  # every bad argument at once, not one per attempt
+            errors.append(str(e))
+    if not errors:
+        try:
+            submission_meta(task, flags)  # what the flags say together, before anything is read or written
+        except ConfigError as e:
             errors.append(str(e))
     if errors:
         raise ConfigError("; ".join(errors))

@@ -96,4 +96,9 @@ def submission_meta(task: str, flags: Mapping[str, bool] | None = None) -> dict[
         if not isinstance(value, bool):
             raise ConfigError(f"submission meta: {key} must be a bool, got {value!r}")
         merged[key] = value
+    if not merged["use_lidar"]:
+        # The flags put a submission in the lidar track or the open one: this one would say that a method that
+        # reads only the LiDAR did not use it.
+        raise ConfigError("submission meta: use_lidar=false, but lptpipe's method reads the LiDAR (it is the "
+                          "input of every stage); its submissions say use_lidar=true")
     return {"task": task, **{key: merged[key] for key in META_FLAGS}}
