@@ -64,10 +64,11 @@ def test_a_training_step_under_bf16_autocast_gives_the_losses_of_fp32(batch):
     # The RPN sees the same anchors and targets in both: its losses agree to bf16's precision. (With anchors in
     # bf16 its objectness loss was 26 % higher.) The cascade's sampled RoIs may differ, so looser there.
     mixed = {name: float(value.detach()) for name, value in mixed.items()}
+    full = {name: float(value.detach()) for name, value in full.items()}
     for name in ("loss_rpn_cls", "loss_rpn_box", "loss_semantic"):
-        assert mixed[name] == pytest.approx(float(full[name]), rel=0.02), name
+        assert mixed[name] == pytest.approx(full[name], rel=0.02), name
     for name in full:
-        assert mixed[name] == pytest.approx(float(full[name]), rel=0.3, abs=0.02), name
+        assert mixed[name] == pytest.approx(full[name], rel=0.3, abs=0.02), name
 
 
 def test_detections_under_bf16_autocast_are_float32_and_agree_with_fp32(batch):
