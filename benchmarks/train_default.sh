@@ -46,7 +46,11 @@
 #                                       (`lptpipe average`; benchmarks/RESULTS.md, "Weight averaging"), the model
 #                                       before the round among them where the round starts with "base"; a round
 #                                       of one sibling and no "base" is a plain cycle; the last model is the
-#                                       shipped one; empty: none
+#                                       shipped one; empty: none. A sibling ending in @WORLD trains on a world
+#                                       of its own, `lptpipe synth --scenes FRESH_SCENES --seed WORLD` in
+#                                       $WORK/trainval-seedWORLD (made when missing; ~3.8 GB for 150 scenes),
+#                                       instead of the DATA_SEED world: "Fresh training worlds" in RESULTS.md
+#   FRESH_SCENES [150] SYNTH_JOBS [2]   scenes of such a world, and the processes that make it (the same bytes)
 #   DEVICE [cpu]                        cpu or cuda (AMP bf16 there); the model is checked on the CPU after
 #   INSTALL [1]                         copy the trained model to lptpipe/assets/ (0: only score it)
 #   OUT []                              also copy the model (in parts under 16 MiB, with its sha256), run.json,
@@ -59,6 +63,8 @@ cd "$(dirname "$0")/.."
 WORK=${WORK:-/tmp/lptpipe-train-default}
 SCENES=${SCENES:-100}
 DATA_SEED=${DATA_SEED:-7}
+FRESH_SCENES=${FRESH_SCENES:-150}
+SYNTH_JOBS=${SYNTH_JOBS:-2}
 THREADS=${THREADS:-1}
 WORKERS=${WORKERS:-1}
 ITERS=${ITERS:-}
@@ -102,18 +108,32 @@ time lptpipe train --data "$WORK/trainval" --version v1.0-trainval --split train
 MODEL="$RUN/model.safetensors"
 
 # 2b. The further cycles, each from the model before it (each resumed likewise if interrupted).
-# seeded_cycle FROM OUT SPEC: train OUT from the model FROM by SPEC (ITERATIONS:LR_STEPS:SEED[:KEY=VALUE+...]).
+# world_dir SEED: the training world of that seed, made first if missing (synth moves a world into place only
+# once it is whole, so an interrupted one is made again).
+world_dir() {
+  local seed=$1 dir
+  if [ "$seed" = "$DATA_SEED" ]; then echo "$WORK/trainval"; return; fi
+  dir="$WORK/trainval-seed$seed"
+  if [ ! -d "$dir/v1.0-trainval" ]; then
+    lptpipe synth --out "$dir" --version v1.0-trainval --scenes "$FRESH_SCENES" --seed "$seed" --jobs "$SYNTH_JOBS" >&2
+  fi
+  echo "$dir"
+}
+# seeded_cycle FROM OUT SPEC: train OUT from the model FROM by SPEC (ITERATIONS:LR_STEPS:SEED[:KEY=VALUE+...][@WORLD]).
 seeded_cycle() {
-  local from=$1 out=$2 spec=$3 s_iters s_steps s_seed s_sets
+  local from=$1 out=$2 spec=$3 s_iters s_steps s_seed s_sets s_world=$DATA_SEED data
+  if [ "${spec#*@}" != "$spec" ]; then s_world=${spec##*@}; spec=${spec%@*}; fi
   IFS=: read -r s_iters s_steps s_seed s_sets <<< "$spec"
-  if [ -z "$s_iters" ] || [ -z "$s_steps" ] || [ -z "$s_seed" ]; then
-    echo "CYCLES / SOUP: '$spec' is not ITERATIONS:LR_STEPS:SEED[:KEY=VALUE+...] (e.g. 1000:640,880:11)" >&2
+  if [ -z "$s_iters" ] || [ -z "$s_steps" ] || [ -z "$s_seed" ] || ! [[ "$s_world" =~ ^[0-9]+$ ]]; then
+    echo "CYCLES / SOUP: '$3' is not ITERATIONS:LR_STEPS:SEED[:KEY=VALUE+...][@WORLD] (e.g. 1000:640,880:11 or" \
+      "1000:640,880:17@8)" >&2
     exit 2
   fi
+  data=$(world_dir "$s_world")
   local set_args=() start=(--init-from "$from")
   if [ -n "$s_sets" ]; then add_sets set_args "$s_sets"; fi
   if [ -f "$out/checkpoints/latest.json" ]; then start=(--resume); fi
-  time lptpipe train --data "$WORK/trainval" --version v1.0-trainval --split train --config efficientlpt-lite \
+  time lptpipe train --data "$data" --version v1.0-trainval --split train --config efficientlpt-lite \
     --out "$out" --threads "$THREADS" --workers "$WORKERS" --device "$DEVICE" ${BATCH:+--batch-size "$BATCH"} \
     --iters "$s_iters" --set "training.lr_steps=[$s_steps]" "${set_args[@]}" --seed "$s_seed" "${start[@]}"
 }
