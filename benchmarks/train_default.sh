@@ -50,7 +50,8 @@
 #                                       of its own, `lptpipe synth --scenes FRESH_SCENES --seed WORLD` in
 #                                       $WORK/trainval-seedWORLD (made when missing; ~3.8 GB for 150 scenes),
 #                                       instead of the DATA_SEED world: "Fresh training worlds" in RESULTS.md
-#   FRESH_SCENES [150] SYNTH_JOBS [2]   scenes of such a world, and the processes that make it (the same bytes)
+#   FRESH_SCENES [150] SYNTH_JOBS [2]   scenes of such a world, and the processes that make a world (the same
+#                                       bytes whatever their number)
 #   DEVICE [cpu]                        cpu or cuda (AMP bf16 there); the model is checked on the CPU after
 #   INSTALL [1]                         copy the trained model to lptpipe/assets/ (0: only score it)
 #   OUT []                              also copy the model (in parts under 16 MiB, with its sha256), run.json,
@@ -91,9 +92,18 @@ ASSET=lptpipe/assets/efficientlpt-lite.safetensors
 mkdir -p "$WORK"
 
 # 1. Training data: 40 keyframes per scene (the default), normal traffic, no sweeps.
-if [ ! -d "$WORK/trainval/v1.0-trainval" ]; then
-  lptpipe synth --out "$WORK/trainval" --version v1.0-trainval --scenes "$SCENES" --seed "$DATA_SEED"
-fi
+# world_dir SEED: the training world of that seed, DATA_SEED's of SCENES scenes in $WORK/trainval, any other of
+# FRESH_SCENES in $WORK/trainval-seedSEED; made first if missing (synth moves a world into place only once it is
+# whole, so an interrupted one is made again).
+world_dir() {
+  local seed=$1 dir=$WORK/trainval scenes=$SCENES
+  if [ "$seed" != "$DATA_SEED" ]; then dir="$WORK/trainval-seed$seed"; scenes=$FRESH_SCENES; fi
+  if [ ! -d "$dir/v1.0-trainval" ]; then
+    lptpipe synth --out "$dir" --version v1.0-trainval --scenes "$scenes" --seed "$seed" --jobs "$SYNTH_JOBS" >&2
+  fi
+  echo "$dir"
+}
+TRAINVAL=$(world_dir "$DATA_SEED")
 
 # 2. Training on the train split; a run folder with a checkpoint is resumed where it stopped.
 resume=()
@@ -103,22 +113,11 @@ if [ -n "$ITERS" ]; then iters=(--iters "$ITERS"); fi
 if [ -n "$BATCH" ]; then iters+=(--batch-size "$BATCH"); fi
 if [ -n "$LR_STEPS" ]; then iters+=(--set "training.lr_steps=[$LR_STEPS]"); fi
 if [ -n "$SETS" ]; then add_sets iters "$SETS"; fi
-time lptpipe train --data "$WORK/trainval" --version v1.0-trainval --split train --config efficientlpt-lite \
+time lptpipe train --data "$TRAINVAL" --version v1.0-trainval --split train --config efficientlpt-lite \
   --out "$RUN" --threads "$THREADS" --workers "$WORKERS" --device "$DEVICE" "${iters[@]}" "${resume[@]}"
 MODEL="$RUN/model.safetensors"
 
 # 2b. The further cycles, each from the model before it (each resumed likewise if interrupted).
-# world_dir SEED: the training world of that seed, made first if missing (synth moves a world into place only
-# once it is whole, so an interrupted one is made again).
-world_dir() {
-  local seed=$1 dir
-  if [ "$seed" = "$DATA_SEED" ]; then echo "$WORK/trainval"; return; fi
-  dir="$WORK/trainval-seed$seed"
-  if [ ! -d "$dir/v1.0-trainval" ]; then
-    lptpipe synth --out "$dir" --version v1.0-trainval --scenes "$FRESH_SCENES" --seed "$seed" --jobs "$SYNTH_JOBS" >&2
-  fi
-  echo "$dir"
-}
 # seeded_cycle FROM OUT SPEC: train OUT from the model FROM by SPEC (ITERATIONS:LR_STEPS:SEED[:KEY=VALUE+...][@WORLD]).
 seeded_cycle() {
   local from=$1 out=$2 spec=$3 s_iters s_steps s_seed s_sets s_world=$DATA_SEED data
