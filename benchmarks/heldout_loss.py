@@ -25,20 +25,25 @@ from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.model.checkpoint import load_checkpoint
 from lptpipe.pipeline.params import load_stage_defaults
+from lptpipe.training.config import load_training_config
 from lptpipe.training.data import TripletDataset, collate, split_samples
 
 
-def sampled_triplets(data: Path, version: str, split: str, count: int, seed: int, model) -> tuple[TripletDataset, int]:
+def sampled_triplets(
+    data: Path, version: str, split: str, count: int, seed: int, model, mask_gap: int | None = None
+) -> tuple[TripletDataset, int]:
     """A seeded sample of at most `count` triplets of a split, built as training builds them (the [project] and
-    [accumulate] stage defaults), prepared for model's input size and normalisation, not augmented; and how many
-    triplets the split holds."""
+    [accumulate] stage defaults), prepared for model's input size and normalisation, not augmented, with the mask
+    targets of mask_gap (None: the training table of the model's config); and how many triplets the split holds."""
+    if mask_gap is None:
+        mask_gap = load_training_config(model.config.name).mask_gap
     defaults = load_stage_defaults()
     projection = ProjectionParams.from_mapping(defaults["project"])
     reader = NuScenesReader(data, version)
     keys = split_samples(reader, split)
     chosen = np.random.default_rng(seed).choice(len(keys), min(count, len(keys)), replace=False)
     dataset = TripletDataset(reader, [keys[i] for i in chosen], projection, int(defaults["accumulate"]["num_scans"]),
-                             model.config.input_size, model.normalisation)
+                             model.config.input_size, model.normalisation, mask_gap=mask_gap)
     return dataset, len(keys)
 
 
@@ -73,11 +78,14 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--mask-gap", type=int, default=None,
+                        help="training.mask_gap of the targets (default: the config's training table)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
     first = load_checkpoint(args.checkpoints[0])
-    dataset, total = sampled_triplets(args.data, args.version, args.split, args.triplets, args.seed, first)
+    dataset, total = sampled_triplets(args.data, args.version, args.split, args.triplets, args.seed, first,
+                                      args.mask_gap)
     batches = list(sample_batches(dataset, args.batch_size))
     print(f"{args.data} {args.split}: {len(dataset)} of {total} triplets (seed {args.seed}), batch {args.batch_size}")
     for index, path in enumerate(args.checkpoints):

@@ -299,7 +299,7 @@ def test_mask_gaps_between_pixels_of_one_instance_are_filled() -> None:
     np.testing.assert_array_equal(mask, expected)
     assert target.boxes.tolist() == [[1, 0, 4, 5]]
     assert (target.semantic[[1, 3]][:, 1:4] == IGNORE_LABEL).sum() == 5  # the semantic target still ignores them
-    raw = build_target(semantic, instance, fill_gaps=False)
+    raw = build_target(semantic, instance, mask_gap=0)
     assert int(raw.masks[0].sum()) == 9
     np.testing.assert_array_equal(fill_mask_gaps(semantic, instance.astype(np.int64)) == 6, expected)
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from numba import njit
 
 from lptpipe.model.semantic_loss import IGNORE_LABEL
 from lptpipe.taxonomy import STUFF_CLASSES, THING_CLASSES
@@ -56,36 +57,52 @@ def semantic_channels(semantic: np.ndarray) -> np.ndarray:
     return channels
 
 
-def fill_mask_gaps(semantic: np.ndarray, instance: np.ndarray) -> np.ndarray:
-    """instance ids with every void pixel (semantic 0: empty or unlabelled) that lies between two pixels of one
-    instance, directly above and below it or directly left and right of it, given to that instance.
+def fill_mask_gaps(semantic: np.ndarray, instance: np.ndarray, max_gap: int = 1) -> np.ndarray:
+    """instance ids with every void pixel (semantic 0: empty or unlabelled) that lies in a run of at most max_gap
+    void pixels between two pixels of one instance, in a column (first) or in a row, given to that instance.
 
     A range image leaves rows and columns without a point inside an object (between the beams, between the
     azimuth steps of the scans); the object's silhouette covers them. A mask head predicting 14 x 14 or 28 x 28
     cells cannot reproduce such a comb, and trained on it learns probabilities near 0.5 that lose the fusion.
+    The gaps widen with the input size (2 rows per beam at 64 x 1024, 4 at the native 128 x 2048, 8 once labels
+    are grown to 256 x 4096), and so must max_gap (manifests/training.toml, mask_gap). max_gap 0 fills nothing.
     """
-    filled = instance.copy()
-    for axis in (0, 1):
-        before = np.roll(filled, 1, axis=axis)
-        after = np.roll(filled, -1, axis=axis)
-        gap = (filled == 0) & (semantic == 0) & (before == after) & (before > 0)
-        # np.roll wraps around; the first and last row / column have only one neighbour.
-        edge = [slice(None)] * 2
-        edge[axis] = [0, -1]
-        gap[tuple(edge)] = False
-        filled = np.where(gap, before, filled)
+    if isinstance(max_gap, bool) or not isinstance(max_gap, int) or max_gap < 0:
+        raise ValueError(f"max_gap must be a non-negative integer, got {max_gap!r}")
+    filled = np.ascontiguousarray(instance, dtype=np.int64).copy()
+    void = np.ascontiguousarray(semantic == 0)
+    _fill_runs(filled, void, max_gap)  # down the columns
+    _fill_runs(filled.T, void.T, max_gap)  # along the rows, of what the columns left
     return filled
 
 
-def build_target(semantic: np.ndarray, instance: np.ndarray, *, fill_gaps: bool = True) -> TrainingTarget:
+@njit(cache=True)
+def _fill_runs(instance: np.ndarray, void: np.ndarray, max_gap: int) -> None:
+    """In place, along axis 0 of instance (L, M): each run of at most max_gap free pixels (void and of no instance)
+    between two pixels of one instance joins it. A run is written behind the scan, so it reads only what it started
+    with."""
+    length, lines = instance.shape
+    for j in range(lines):
+        last = -1  # position of the last held pixel of this line
+        for i in range(length):
+            if void[i, j] and instance[i, j] == 0:
+                continue
+            if last >= 0 and 1 < i - last <= max_gap + 1 and instance[i, j] > 0 and instance[last, j] == instance[i, j]:
+                for k in range(last + 1, i):
+                    instance[k, j] = instance[i, j]
+            last = i
+
+
+def build_target(semantic: np.ndarray, instance: np.ndarray, *, mask_gap: int = 1) -> TrainingTarget:
     """Targets from a panoptic image at the network input size.
 
     semantic: (h, w) challenge ids 0..16; instance: (h, w) local instance ids (0 = none), as
     lptpipe.inference.oracle.oracle_panoptic gives them after lptpipe.model.preprocess.resize_labels. Ids need
     not be compact (an instance may vanish in the resize); instances come out in ascending id order. Every pixel
     of an instance must carry the same thing class; ValueError otherwise.
-    fill_gaps: the instance masks also cover the void pixels that fill_mask_gaps gives them (the boxes stay the
-    tight boxes of the labelled pixels, which contain those gaps; the semantic target keeps them ignored).
+    mask_gap: the instance masks also cover the void pixels that fill_mask_gaps(..., max_gap=mask_gap) gives them
+    (0: none; the boxes stay the tight boxes of the labelled pixels, which contain those gaps; the semantic target
+    keeps them ignored).
     """
     semantic = np.asarray(semantic)
     instance = np.asarray(instance)
@@ -124,8 +141,8 @@ def build_target(semantic: np.ndarray, instance: np.ndarray, *, fill_gaps: bool 
     np.maximum.at(box[:, 3], slot, rows)
     box[:, 2:] += 1
 
-    if fill_gaps:
-        flat_instance = fill_mask_gaps(semantic, instance.astype(np.int64)).reshape(-1)
+    if mask_gap:
+        flat_instance = fill_mask_gaps(semantic, instance.astype(np.int64), mask_gap).reshape(-1)
         thing_pixels = np.flatnonzero(flat_instance > 0)
         slot = np.searchsorted(ids, flat_instance[thing_pixels])
     masks = np.zeros((count, height * width), dtype=bool)

@@ -38,6 +38,9 @@ class TrainingConfig:
     # table or --set turns them on; runs from before these fields read them as off.
     augment_yaw: bool = False  # rotate each training triplet by a uniform random heading
     augment_mirror: bool = False  # mirror each training triplet left for right with probability 1/2
+    # The widest run of void pixels inside an instance that its mask target covers (lptpipe.model.targets.
+    # fill_mask_gaps): the gaps between beams widen with the input size. Runs from before the field filled 1.
+    mask_gap: int = 1
 
     def __post_init__(self) -> None:
         positive = ("iterations", "batch_size", "checkpoint_every", "normalisation_samples")
@@ -58,6 +61,8 @@ class TrainingConfig:
         for name in AUGMENTATION_FIELDS:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"training.{name} must be true or false, got {getattr(self, name)!r}")
+        if isinstance(self.mask_gap, bool) or not isinstance(self.mask_gap, int) or self.mask_gap < 0:
+            raise ConfigError(f"training.mask_gap must be a non-negative integer, got {self.mask_gap!r}")
         self.schedule()  # validates the schedule fields
 
     def schedule(self) -> LearningRateSchedule:

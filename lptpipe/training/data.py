@@ -143,6 +143,7 @@ class TripletDataset(torch.utils.data.Dataset):
         input_size: tuple[int, int],
         normalisation=None,
         augmentation: ViewAugmentation | None = None,
+        mask_gap: int = 1,
     ) -> None:
         self.reader = reader
         self.keys = list(keys)
@@ -151,6 +152,7 @@ class TripletDataset(torch.utils.data.Dataset):
         self.input_size = input_size
         self.normalisation = normalisation
         self.augmentation = augmentation
+        self.mask_gap = mask_gap
         self._scenes: dict[str, Scene] = {}
 
     def __len__(self) -> int:
@@ -186,7 +188,7 @@ class TripletDataset(torch.utils.data.Dataset):
         native, panoptic = self.triplet(index, view)
         image = prepare_image(native, self.normalisation, self.input_size)
         semantic, instance = resize_panoptic(panoptic, self.input_size)
-        return image, build_target(semantic, instance)
+        return image, build_target(semantic, instance, mask_gap=self.mask_gap)
 
 
 def collate(batch: list) -> tuple[torch.Tensor, list]:

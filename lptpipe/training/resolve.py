@@ -174,6 +174,7 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
     dataset = TripletDataset(
         reader, keys, projection, num_scans, (model_config.input_height, model_config.input_width),
         augmentation=ViewAugmentation(training.augment_yaw, training.augment_mirror, training.seed),
+        mask_gap=training.mask_gap,
     )
     setup = TrainingSetup(
         out=out,
