@@ -37,13 +37,21 @@ def sampled_triplets(
     targets of mask_gap (None: the training table of the model's config); and how many triplets the split holds."""
     if mask_gap is None:
         mask_gap = load_training_config(model.config.name).mask_gap
+    return sampled_dataset(data, version, split, count, seed, model.config.input_size, model.normalisation, mask_gap)
+
+
+def sampled_dataset(
+    data: Path, version: str, split: str, count: int, seed: int, input_size, normalisation=None, mask_gap: int = 1
+) -> tuple[TripletDataset, int]:
+    """sampled_triplets for any input size: the same seeded choice of triplets (normalisation None: targets and
+    native triplets only)."""
     defaults = load_stage_defaults()
     projection = ProjectionParams.from_mapping(defaults["project"])
     reader = NuScenesReader(data, version)
     keys = split_samples(reader, split)
     chosen = np.random.default_rng(seed).choice(len(keys), min(count, len(keys)), replace=False)
     dataset = TripletDataset(reader, [keys[i] for i in chosen], projection, int(defaults["accumulate"]["num_scans"]),
-                             model.config.input_size, model.normalisation, mask_gap=mask_gap)
+                             tuple(input_size), normalisation, mask_gap=mask_gap)
     return dataset, len(keys)
 
 

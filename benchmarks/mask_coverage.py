@@ -5,7 +5,7 @@ pixels form a comb; the mask targets fill runs of up to mask_gap void pixels bet
 (lptpipe.model.targets.fill_mask_gaps). The comb widens with the input size, and a gap left open is a comb the
 mask head must learn to draw. This prints, per input size and gap, the median share of an instance's tight box
 that its target covers (instances whose box holds at least 16 pixels), over a seeded sample of a split's triplets
-built as training builds them (the [project] and [accumulate] stage defaults, no augmentation):
+built as training builds them (benchmarks/heldout_loss.py's sample, no augmentation):
 
     python benchmarks/mask_coverage.py --data D [--version v1.0-trainval] [--split val] [--triplets 12]
         [--size 64x1024:1,3 --size 128x2048:1,3,5 --size 256x4096:1,3,7]
@@ -17,14 +17,10 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+from heldout_loss import sampled_dataset
 
-from lptpipe.data.nuscenes import NuScenesReader
-from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.model.preprocess import resize_panoptic
-from lptpipe.model.sample import triplet_sample
 from lptpipe.model.targets import build_target
-from lptpipe.pipeline.params import load_stage_defaults
-from lptpipe.training.data import split_samples
 
 DEFAULT_SIZES = ("64x1024:1,3", "128x2048:1,3,5", "256x4096:1,3,7")
 
@@ -60,17 +56,10 @@ def main() -> None:
     args = parser.parse_args()
     sizes = args.size or [parse_size(s) for s in DEFAULT_SIZES]
 
-    defaults = load_stage_defaults()
-    projection = ProjectionParams.from_mapping(defaults["project"])
-    reader = NuScenesReader(args.data, args.version)
-    keys = split_samples(reader, args.split)
-    chosen = np.random.default_rng(args.seed).choice(len(keys), min(args.triplets, len(keys)), replace=False)
-    panoptics = [
-        triplet_sample(reader.scene(keys[i].scene), keys[i].keyframe, projection,
-                       num_scans=int(defaults["accumulate"]["num_scans"]))[1]
-        for i in chosen
-    ]
-    print(f"{args.data} {args.split}: {len(chosen)} of {len(keys)} triplets (seed {args.seed})")
+    # The native triplets of heldout_loss.py's sample; the dataset's own input size is not used.
+    dataset, total = sampled_dataset(args.data, args.version, args.split, args.triplets, args.seed, sizes[0][0])
+    panoptics = [dataset.triplet(i)[1] for i in range(len(dataset))]
+    print(f"{args.data} {args.split}: {len(dataset)} of {total} triplets (seed {args.seed})")
     for size, gaps in sizes:
         resized = [resize_panoptic(p, size) for p in panoptics]
         for gap in gaps:

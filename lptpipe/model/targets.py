@@ -69,7 +69,7 @@ def fill_mask_gaps(semantic: np.ndarray, instance: np.ndarray, max_gap: int = 1)
     """
     if isinstance(max_gap, bool) or not isinstance(max_gap, int) or max_gap < 0:
         raise ValueError(f"max_gap must be a non-negative integer, got {max_gap!r}")
-    filled = np.ascontiguousarray(instance, dtype=np.int64).copy()
+    filled = np.array(instance, dtype=np.int64)  # a C-ordered copy, written in place
     void = np.ascontiguousarray(semantic == 0)
     _fill_runs(filled, void, max_gap)  # down the columns
     _fill_runs(filled.T, void.T, max_gap)  # along the rows, of what the columns left
@@ -142,7 +142,7 @@ def build_target(semantic: np.ndarray, instance: np.ndarray, *, mask_gap: int = 
     box[:, 2:] += 1
 
     if mask_gap:
-        flat_instance = fill_mask_gaps(semantic, instance.astype(np.int64), mask_gap).reshape(-1)
+        flat_instance = fill_mask_gaps(semantic, instance, mask_gap).reshape(-1)
         thing_pixels = np.flatnonzero(flat_instance > 0)
         slot = np.searchsorted(ids, flat_instance[thing_pixels])
     masks = np.zeros((count, height * width), dtype=bool)
