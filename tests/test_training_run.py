@@ -354,9 +354,9 @@ def test_init_from_a_trained_checkpoint(tmp_path, mini_root, tiny_config):
         resolve(options(tmp_path / "a", mini_root, tiny_config, init_from=tmp_path / "missing.safetensors"))
     with pytest.raises(ConfigError, match="exclude each other"):
         resolve(options(tmp_path / "a", mini_root, tiny_config, init_from=donor_path, init_imagenet=donor_path))
-    with pytest.raises(ConfigError, match=r"differs from the run's .*input_height: 32 vs 64"):
+    with pytest.raises(ConfigError, match=r"differs from the run's .*fpn_channels: \d+ vs 24"):
         resolve(options(tmp_path / "a", mini_root, tiny_config, init_from=donor_path,
-                        overrides=(*FAST, "model.input_height=64")))
+                        overrides=(*FAST, "model.fpn_channels=24")))
     # A field that only chooses targets, samples or test-time selection may change: the run trains with it.
     messages = []
     retuned, _ = resolve(options(tmp_path / "retuned", mini_root, tiny_config, iters=1, init_from=donor_path,
@@ -366,6 +366,14 @@ def test_init_from_a_trained_checkpoint(tmp_path, mini_root, tiny_config):
     assert any("retunes" in m and "rpn.pos_iou_thresh: 0.7 vs 0.5" in m for m in messages)
     run_training(dataclasses.replace(retuned, echo=messages.append), resume=False)
     assert load_checkpoint(tmp_path / "retuned" / "model.safetensors").config == retuned.model_config
+    # So may the input size: the same weights fine-tune at twice the rows (the native nuScenes height at full size).
+    messages = []
+    taller, _ = resolve(options(tmp_path / "taller", mini_root, tiny_config, iters=1, init_from=donor_path,
+                                overrides=(*FAST, "model.input_height=64")), echo=messages.append)
+    assert taller.model_config == dataclasses.replace(donor.config, input_height=64)
+    assert any("retunes" in m and "input_height: 32 vs 64" in m for m in messages)
+    run_training(dataclasses.replace(taller, echo=messages.append), resume=False)
+    assert load_checkpoint(tmp_path / "taller" / "model.safetensors").input_size == (64, donor.config.input_width)
     with pytest.raises(ConfigError, match=r"differs from the run's .*anchors.scales: \[.*\] vs \[4.0\]"):
         resolve(options(tmp_path / "a", mini_root, tiny_config, init_from=donor_path,
                         overrides=(*FAST, "model.anchors.scales=[4.0]", "model.rpn.pos_iou_thresh=0.5")))

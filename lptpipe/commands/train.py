@@ -110,8 +110,9 @@ def train(
             "--init-from",
             help="A trained lptpipe checkpoint (model.safetensors, e.g. the shipped default) to start a new run "
             "from: every weight and its input normalisation (not recomputed); its network must equal --config's, "
-            "except for fields that only choose targets, samples, losses or test-time selection (e.g. "
-            "--set model.rpn.pos_iou_thresh=0.5), which the run takes from --config and --set. "
+            "except for the input size and fields that only choose targets, samples, losses or test-time "
+            "selection (e.g. --set model.input_height=128 or --set model.rpn.pos_iou_thresh=0.5), which the run "
+            "takes from --config and --set. "
             "The optimizer starts afresh with the run's schedule.",
         ),
     ] = None,

@@ -113,11 +113,14 @@ def read_checkpoint_config(path: str | Path) -> tuple[ModelConfig, Normalisation
         raise ConfigError(f"{path}: {e}") from None
 
 
-# Fields that choose training targets, samples and losses or test-time selection, not what a weight computes: a
-# run started --init-from a checkpoint may change them (e.g. refit the RPN's anchor assignment to the objects' sizes)
-# and keep every weight. Widths, anchors, RoI levels and the cascade's delta scales are not among them.
+# Fields that choose the input size, training targets, samples and losses or test-time selection, not what a weight
+# computes: a run started --init-from a checkpoint may change them (e.g. refit the RPN's anchor assignment to the
+# objects' sizes) and keep every weight. Widths, anchors, RoI levels and the cascade's delta scales are not among
+# them. The input size is: every tensor is a convolution, a norm or a per-RoI layer, so the same weights run at any
+# size, and a run that changes it fine-tunes them to objects that cover other pixel counts (anchors stay in pixels).
 RETUNABLE_FIELDS = frozenset(
-    {f"semantic_head.{k}" for k in ("ohem_fraction", "loss_weight")}
+    {"input_height", "input_width"}
+    | {f"semantic_head.{k}" for k in ("ohem_fraction", "loss_weight")}
     | {
         f"rpn.{k}"
         for k in (
