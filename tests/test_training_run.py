@@ -366,7 +366,7 @@ def test_init_from_a_trained_checkpoint(tmp_path, mini_root, tiny_config):
     assert any("retunes" in m and "rpn.pos_iou_thresh: 0.7 vs 0.5" in m for m in messages)
     run_training(dataclasses.replace(retuned, echo=messages.append), resume=False)
     assert load_checkpoint(tmp_path / "retuned" / "model.safetensors").config == retuned.model_config
-    # So may the input size: the same weights fine-tune at twice the rows (the native nuScenes height at full size).
+    # So may the input size: the same weights fine-tune at twice the rows (as the lite model's do at 128 x 2048).
     messages = []
     taller, _ = resolve(options(tmp_path / "taller", mini_root, tiny_config, iters=1, init_from=donor_path,
                                 overrides=(*FAST, "model.input_height=64")), echo=messages.append)
