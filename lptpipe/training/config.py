@@ -56,13 +56,13 @@ class TrainingConfig:
             raise ConfigError(f"training.grad_clip_norm must be positive, got {self.grad_clip_norm}")
         if self.amp not in AMP_MODES:
             raise ConfigError(f"training.amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError(f"training.seed must be a non-negative integer, got {self.seed!r}")
+        for name in ("seed", "mask_gap"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ConfigError(f"training.{name} must be a non-negative integer, got {value!r}")
         for name in AUGMENTATION_FIELDS:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"training.{name} must be true or false, got {getattr(self, name)!r}")
-        if isinstance(self.mask_gap, bool) or not isinstance(self.mask_gap, int) or self.mask_gap < 0:
-            raise ConfigError(f"training.mask_gap must be a non-negative integer, got {self.mask_gap!r}")
         self.schedule()  # validates the schedule fields
 
     def schedule(self) -> LearningRateSchedule:
