@@ -16,6 +16,7 @@ import numpy as np
 
 from lptpipe.data.nuscenes import NuScenesReader, scan_point_count
 from lptpipe.errors import ConfigError, LptpipeError
+from lptpipe.paths import check_folder_target
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.manifest import STATUS_DONE, SceneManifest
 from lptpipe.pipeline.params import StageParams, apply_overrides, load_stage_defaults
@@ -330,8 +331,7 @@ def write_submission(
     from lptpipe.pipeline.lock import FolderItselfLock
 
     results_dir = Path(results_dir)
-    if results_dir.exists() and not results_dir.is_dir():
-        raise ConfigError(f"--out {results_dir} is a file, not a folder")
+    check_folder_target(results_dir, "--out")
     made = not results_dir.exists()
     results_dir.mkdir(parents=True, exist_ok=True)
     # Two submits into one folder would move each other's folders out from under them.

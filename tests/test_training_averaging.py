@@ -158,12 +158,12 @@ def test_an_out_that_cannot_be_a_file_is_refused_before_any_work(members, tmp_pa
     folder = tmp_path / "folder"
     folder.mkdir()
     code, output = cli("average", *members, "--out", folder, "--force")
-    assert code == 2 and f"{folder}: is a folder; --out names the checkpoint file" in output
+    assert code == 2 and f"--out {folder} is a folder; give the checkpoint file to write" in output
     assert list(folder.iterdir()) == []
     blocker = tmp_path / "notes.txt"
     blocker.write_text("a file")
     code, output = cli("average", *members, "--out", blocker / "soup.safetensors")
-    assert code == 2 and f"{blocker} is a file and not a folder" in output
+    assert code == 2 and f"{blocker} is a file, not a folder" in output
 
 
 def test_command_writes_a_checkpoint_that_runs(members, tmp_path) -> None:

@@ -25,13 +25,10 @@ def average(
     names and sha256 digests.
     """
     from lptpipe.errors import ConfigError
+    from lptpipe.paths import check_file_target
     from lptpipe.training.averaging import write_average
 
-    if out.is_dir():
-        raise ConfigError(f"{out}: is a folder; --out names the checkpoint file to write (.safetensors)")
-    above = next((p for p in out.parents if p.exists()), None)
-    if above is not None and not above.is_dir():
-        raise ConfigError(f"{out}: cannot be written, {above} is a file and not a folder")
+    check_file_target(out, "--out", "the checkpoint file to write (.safetensors)")
     if out.exists() and not force:
         raise ConfigError(f"{out}: already exists; pass --force to replace it")
     if out.resolve() in {p.resolve() for p in checkpoints}:

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from lptpipe.errors import ConfigError
+from lptpipe.paths import check_folder_target
 
 
 def demo(
@@ -72,8 +73,7 @@ def demo(
         jobs=jobs,
     )
     params = settings.checked_params()  # a bad --set stops the demo before any data is made or anything recorded
-    if directory.exists() and not directory.is_dir():
-        raise ConfigError(f"--dir {directory} is a file, not a folder")
+    check_folder_target(directory, "--dir")
     check_checkpoint_fits(checkpoint, params)
     if (data / version).is_dir():
         check_reused_dataset(data, seed, keyframes)

@@ -136,13 +136,10 @@ def tq_breakdown_path(metrics_json: Path) -> Path:
 def check_output_paths(out: Path, task: str) -> None:
     """ConfigError unless the metrics file (and, for tracking, the TQ breakdown beside it) can be written: checked
     before scoring, which takes minutes on a split."""
+    from lptpipe.paths import check_file_target
+
     for path in (out, tq_breakdown_path(out)) if task == "tracking" else (out,):
-        if path.is_dir():
-            raise ConfigError(f"--out {path} is a folder; give the metrics file to write, e.g. "
-                              f"{path / 'metrics.json'}")
-        parent = next((p for p in path.parents if p.exists()), None)
-        if parent is not None and not parent.is_dir():
-            raise ConfigError(f"--out {path}: {parent} is a file, not a folder")
+        check_file_target(path, "--out", f"the metrics file to write, e.g. {path / 'metrics.json'}")
 
 
 def write_json(path: Path, content: dict) -> None:

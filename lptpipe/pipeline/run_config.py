@@ -14,6 +14,7 @@ from typing import Any
 
 from lptpipe import __version__
 from lptpipe.errors import ConfigError
+from lptpipe.paths import check_folder_target
 from lptpipe.pipeline.atomic import atomic_write_text
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.manifest import utc_now
@@ -47,9 +48,7 @@ def save_run_config(work_dir: str | Path, config: Mapping[str, Any]) -> Path:
 
 def check_work_dir(work_dir: Path) -> None:
     """ConfigError where --work (or a folder above it) is a file."""
-    found = next((p for p in (work_dir, *work_dir.parents) if p.exists()), None)
-    if found is not None and not found.is_dir():
-        raise ConfigError(f"--work {work_dir}: {found} is a file, not a folder")
+    check_folder_target(work_dir, "--work")
 
 
 def load_run_config(work_dir: str | Path) -> dict[str, Any]:

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from lptpipe.errors import ConfigError
+from lptpipe.paths import check_folder_target
 from lptpipe.pipeline.atomic import atomic_write_text
 from lptpipe.pipeline.lock import LOCK_NAME as LOCK_FILE
 from lptpipe.pipeline.lock import FolderLock
@@ -125,8 +126,7 @@ class RunLock(FolderLock):
         )
 
     def acquire(self) -> None:
-        if self.run_dir.exists() and not self.run_dir.is_dir():
-            raise ConfigError(f"{self.run_dir}: exists and is not a folder; use a new --out")
+        check_folder_target(self.run_dir, "--out")
         self.run_dir.mkdir(parents=True, exist_ok=True)
         super().acquire()
 
