@@ -89,18 +89,49 @@ def test_a_second_train_on_a_locked_run_fails_at_once_naming_the_holder(run, min
     assert (run / "model.safetensors").is_file()
 
 
-def test_a_refused_new_run_leaves_only_its_lock_file_which_is_no_run(tmp_path, mini_root, tiny_config):
-    new = tmp_path / "new"
+def test_a_refused_new_run_leaves_no_folder_behind(tmp_path, mini_root, tiny_config):
+    new = tmp_path / "made" / "for" / "new"
     code, output = cli("train", "--out", new, "--data", mini_root, "--version", "v1.0-mini", "--split", "test",
                        "--config", tiny_config)
     assert code == 2 and "split 'test' has no panoptic ground truth" in output, output
-    assert [p.name for p in new.iterdir()] == [LOCK_FILE]
+    assert list(tmp_path.iterdir()) == []  # the folders it made for the run, removed again
     code, output = cli(*resume_args(tmp_path / "nowhere"))
     assert code == 2 and "holds no training run" in output
-    # A run killed before it wrote anything leaves only its lock file: the folder is still a fresh one.
-    (new / LOCK_FILE).write_text(json.dumps({"pid": 999999, "host": "elsewhere", "started": "then"}))
-    setup, resume = resolve(options(new, mini_root, tiny_config, iters=1))
-    assert not resume and setup.out == new
+    assert list(tmp_path.iterdir()) == []
+    # A folder that was there before is left, with the lock file in it: a lock file alone is no run.
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code, output = cli("train", "--out", empty, "--data", mini_root, "--version", "v1.0-mini", "--split", "test",
+                       "--config", tiny_config)
+    assert code == 2 and [p.name for p in empty.iterdir()] == [LOCK_FILE]
+    # So does a run killed before it wrote anything: the folder is still a fresh one.
+    (empty / LOCK_FILE).write_text(json.dumps({"pid": 999999, "host": "elsewhere", "started": "then"}))
+    setup, resume = resolve(options(empty, mini_root, tiny_config, iters=1))
+    assert not resume and setup.out == empty
+
+
+def test_a_lock_file_removed_by_its_holder_is_not_taken_by_a_process_that_opened_it_before(tmp_path):
+    run_dir = tmp_path / "run"
+    first = RunLock(run_dir)
+    first.acquire()
+    stale = os.open(run_dir / LOCK_FILE, os.O_RDWR)  # a second trainer has opened the file, not yet locked it
+    first.discard_if_unused()
+    first.release()
+    assert not run_dir.exists()
+    second = RunLock(run_dir)
+    opens = iter([stale])
+    real_open = second._open
+    second._open = lambda: next(opens, None) or real_open()
+    second.acquire()  # locks the unlinked file first, sees it gone, and locks the path's new file
+    try:
+        assert run_dir.is_dir()
+        assert os.fstat(second._fd).st_ino == os.stat(run_dir / LOCK_FILE).st_ino
+        with pytest.raises(ConfigError, match="another lptpipe train is training this run"):
+            RunLock(run_dir).acquire()
+    finally:
+        second.release()
+    with pytest.raises(OSError):
+        os.fstat(stale)  # closed by the second acquire
 
 
 # ------------------------------------------------------------------------------------------------

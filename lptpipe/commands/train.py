@@ -160,6 +160,11 @@ def train(
         progress=not quiet,
     )
     # Locked before resolve reads the folder: what it checks (fresh, same run, latest checkpoint) stays true.
-    with RunLock(out):
-        setup, resuming = resolve(options, echo)
-        run_training(setup, resume=resuming)
+    lock = RunLock(out)
+    with lock:
+        try:
+            setup, resuming = resolve(options, echo)
+            run_training(setup, resume=resuming)
+        except BaseException:
+            lock.discard_if_unused()  # a run refused before it wrote anything leaves no folder
+            raise

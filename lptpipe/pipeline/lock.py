@@ -5,8 +5,10 @@ is, takes a FolderItselfLock instead, which puts no file in it.
 fcntl.flock on <scene>/lptpipe.lock, non-blocking: the second run fails that scene at once, naming
 the holder. The kernel drops a flock when its process dies, however it dies, so a killed run never
 leaves a scene locked. The holder writes its pid and start time into the file for that message and
-empties it on release; the file itself stays (unlinking a flock file lets two processes lock two
-different inodes).
+empties it on release; the file itself stays. Only RunLock removes its file, with a run folder that it
+made and that a refused run left unused (RunLock.discard_if_unused). Unlinking a flock file could let two
+processes lock two different inodes, so acquire takes a lock only on the file that is at the path once
+it is locked, and opens the path again otherwise.
 """
 
 from __future__ import annotations
@@ -48,6 +50,18 @@ class FolderLock:
     def _open(self) -> int:
         return os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
 
+    def _prepare(self) -> None:
+        """Before each open: what must exist for it (RunLock makes its folder here)."""
+
+    def _still_at_path(self, fd: int) -> bool:
+        """Whether the file locked through fd is still the one at self.path (not unlinked meanwhile)."""
+        try:
+            at_path = os.stat(self.path)
+        except FileNotFoundError:
+            return False
+        locked = os.fstat(fd)
+        return (at_path.st_dev, at_path.st_ino) == (locked.st_dev, locked.st_ino)
+
     def _holder(self) -> dict[str, Any]:
         return _read_holder(self.path) or {}
 
@@ -61,12 +75,17 @@ class FolderLock:
         os.ftruncate(fd, 0)
 
     def acquire(self) -> None:
-        fd = self._open()
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise self.locked_error(self._holder()) from None
+        while True:
+            self._prepare()
+            fd = self._open()
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise self.locked_error(self._holder()) from None
+            if self._still_at_path(fd):
+                break
+            os.close(fd)  # its holder removed it before letting go: lock the path's new file instead
         self._record(fd)
         self._fd = fd
 
@@ -103,6 +122,9 @@ class FolderItselfLock(FolderLock):
 
     def _open(self) -> int:
         return os.open(self.folder, os.O_RDONLY | os.O_DIRECTORY)
+
+    def _still_at_path(self, fd: int) -> bool:
+        return True  # the folder is the lock: nothing removes it while it is held
 
     def _holder(self) -> dict[str, Any]:
         return {}

@@ -110,13 +110,33 @@ class RunLock(FolderLock):
     """`with RunLock(run_dir):` holds the run folder's lock for the whole run, or raises ConfigError at once.
 
     lptpipe.pipeline.lock.FolderLock on RUN/lptpipe.lock; a folder that does not exist is made for it. The lock
-    file stays when the run ends, as SceneLock's does (removing it, or the folder, would let two processes lock
-    two different files), and check_fresh_out takes a folder holding only it for a new one.
+    file stays when the run ends, as SceneLock's does, and check_fresh_out takes a folder holding only it for a
+    new one. A run refused before it wrote anything calls discard_if_unused, so that it leaves no folder behind.
     """
 
     def __init__(self, run_dir: Path) -> None:
         super().__init__(run_dir)
         self.run_dir = Path(run_dir)
+        self._made: list[Path] = []  # the folders acquire made, deepest first
+
+    def _prepare(self) -> None:
+        missing = [p for p in (self.run_dir, *self.run_dir.parents) if not p.exists()]
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._made.extend(p for p in missing if p not in self._made)
+
+    def discard_if_unused(self) -> None:
+        """While the lock is held: where acquire made the run folder and it holds nothing but the lock file,
+        remove both, and the folders above it that acquire made and that are empty now. Another process that
+        opened the lock file meanwhile finds it gone once it gets the lock, and starts again (FolderLock.acquire).
+        """
+        if self._fd is None or not self._made or any(p.name != LOCK_FILE for p in self.run_dir.iterdir()):
+            return
+        self.path.unlink(missing_ok=True)
+        for folder in self._made:
+            try:
+                folder.rmdir()
+            except OSError:  # no longer empty: something else writes there now
+                break
 
     def locked_error(self, holder: dict[str, Any]) -> Exception:
         return ConfigError(
@@ -127,7 +147,6 @@ class RunLock(FolderLock):
 
     def acquire(self) -> None:
         check_folder_target(self.run_dir, "--out")
-        self.run_dir.mkdir(parents=True, exist_ok=True)
         super().acquire()
 
 
