@@ -255,6 +255,10 @@ def test_submit_names_every_bad_argument_at_once(oracle_run, tmp_path):
                     "use_lidar=false")
     assert code == 2 and "use_lidar=false, but lptpipe's method reads the LiDAR" in out, out
     assert not (tmp_path / "r").exists()
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("a file")
+    code, out = cli("submit", "--work", oracle_run, "--split", "mini_val", "--out", blocker / "r")
+    assert code == 2 and f"--out {blocker / 'r'}: {blocker} is a file, not a folder" in out, out
 
 
 def test_a_second_submit_into_a_folder_being_written_is_refused_and_writes_nothing(oracle_run, tmp_path):
