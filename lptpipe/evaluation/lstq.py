@@ -51,16 +51,17 @@ def _sum_by_key(keys: list[np.ndarray], values: list[np.ndarray]) -> tuple[np.nd
     return unique, totals.astype(np.int64)
 
 
-def _first_seen_rank(labels: list[np.ndarray], unique: np.ndarray) -> np.ndarray:
-    """Per label of `unique` (ascending), its rank in the order the devkit's dicts take them in: by the first
-    frame holding it, ascending within a frame."""
+def _first_seen(labels: list[np.ndarray], unique: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per label of `unique` (ascending): its rank in the order the devkit's dicts take them in (by the first
+    frame holding it, ascending within a frame), and the position of that first sighting in the frames' labels
+    concatenated (to read what else the frame recorded of it there)."""
     seen = np.concatenate(labels)
     frame = np.repeat(np.arange(len(labels)), [a.shape[0] for a in labels])
     order = np.lexsort((seen, frame))
     _, first = np.unique(seen[order], return_index=True)  # ascending label: first[i] is unique[i]'s first position
     rank = np.empty(unique.shape[0], dtype=np.int64)
     rank[np.argsort(first, kind="stable")] = np.arange(unique.shape[0])
-    return rank
+    return rank, order[first]
 
 
 class LSTQ:
@@ -102,12 +103,11 @@ class LSTQ:
         term = tpa * (tpa / (gs + ps - tpa))
         # The devkit loops over the gts of a class, and for each over the scene's pool of predictions, each dict
         # in the order it first saw them; bincount adds one by one in the order it is given.
-        gt_rank = _first_seen_rank(tubes.gt_label, gt_label)
-        pred_rank = _first_seen_rank(tubes.pred_label, pred_label)
+        gt_rank, gt_first = _first_seen(tubes.gt_label, gt_label)
+        pred_rank, _ = _first_seen(tubes.pred_label, pred_label)
         order = np.lexsort((pred_rank[p], gt_rank[g]))
         per_gt = np.bincount(g[order], weights=term[order], minlength=gt_label.shape[0])
-        _, first = np.unique(np.concatenate(tubes.gt_label), return_index=True)
-        gt_class = np.concatenate(tubes.gt_class)[first]
+        gt_class = np.concatenate(tubes.gt_class)[gt_first]
         by_rank = np.argsort(gt_rank)
         per_class += np.bincount(gt_class[by_rank], weights=(per_gt / gt_size)[by_rank],
                                  minlength=NUM_CHALLENGE_CLASSES)
