@@ -203,3 +203,55 @@ def test_other_or_broken_configs(model, saved, tmp_path: Path) -> None:
         assert torch.equal(value, original[name]), name
     with pytest.raises(ConfigError, match=r"fpn_channels: 64 vs 96"):
         load_checkpoint(saved, expected_config=dataclasses.replace(retuned, fpn_channels=96), retune=True)
+
+
+def _undotted(items: dict) -> dict:
+    tree: dict = {}
+    for key, value in items.items():
+        *parents, leaf = key.split(".")
+        node = tree
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return tree
+
+
+def _other_values(value):
+    """Candidate values unlike `value`, of its type, nearest first (the first the config accepts is used)."""
+    if isinstance(value, bool):
+        return [not value]
+    if isinstance(value, int):
+        return [value + 1, value * 2, max(1, value - 1)]
+    if isinstance(value, float):
+        return [value * 0.9, value + 0.05, value * 1.1, value - 0.05, 0.5, 0.1]
+    if isinstance(value, list):
+        return [[x * 0.9 if isinstance(x, float) else x for x in value]]
+    return []
+
+
+def test_every_retunable_field_exists_and_leaves_every_tensor_as_it_is() -> None:
+    """RETUNABLE_FIELDS is kept by hand: a name that no longer exists, or a field in it that changes a tensor's name
+    or shape (so that --init-from or retune=True would load weights that do not fit), fails here."""
+    from lptpipe.manifests import dotted_items
+    from lptpipe.model.checkpoint import RETUNABLE_FIELDS
+    from lptpipe.model.config import ModelConfig
+
+    config = load_model_config("efficientlpt-lite")
+    items = dotted_items(config.to_dict())
+    assert sorted(RETUNABLE_FIELDS - set(items)) == []
+    with torch.random.fork_rng(devices=[]):
+        base = {k: tuple(t.shape) for k, t in build_efficientlpt(config, NORMALISATION).state_dict().items()}
+    for field in sorted(RETUNABLE_FIELDS):
+        changed = None
+        for candidate in _other_values(items[field]):
+            if candidate == items[field]:
+                continue
+            try:
+                changed = ModelConfig.from_dict(_undotted({**items, field: candidate}))
+                break
+            except ConfigError:
+                continue
+        assert changed is not None and changed != config, f"no valid other value found for {field}"
+        with torch.random.fork_rng(devices=[]):
+            net = build_efficientlpt(changed, NORMALISATION)
+        assert {k: tuple(t.shape) for k, t in net.state_dict().items()} == base, field
