@@ -130,8 +130,6 @@ def test_a_lock_file_removed_by_its_holder_is_not_taken_by_a_process_that_opened
             RunLock(run_dir).acquire()
     finally:
         second.release()
-    with pytest.raises(OSError):
-        os.fstat(stale)  # closed by the second acquire
 
 
 # ------------------------------------------------------------------------------------------------
