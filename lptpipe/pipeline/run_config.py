@@ -34,7 +34,7 @@ def _json_default(value: Any) -> Any:
 def save_run_config(work_dir: str | Path, config: Mapping[str, Any]) -> Path:
     """Write <work>/run.json atomically (creating the work dir) and return its path."""
     work_dir = Path(work_dir)
-    check_work_dir(work_dir)
+    check_folder_target(work_dir, "--work")
     work_dir.mkdir(parents=True, exist_ok=True)
     data = {"format": RUN_CONFIG_FORMAT, "lptpipe_version": __version__, "saved": utc_now(), "config": dict(config)}
     try:
@@ -46,14 +46,9 @@ def save_run_config(work_dir: str | Path, config: Mapping[str, Any]) -> Path:
     return path
 
 
-def check_work_dir(work_dir: Path) -> None:
-    """ConfigError where --work (or a folder above it) is a file."""
-    check_folder_target(work_dir, "--work")
-
-
 def load_run_config(work_dir: str | Path) -> dict[str, Any]:
     """The `config` saved by save_run_config; a clear error if W is not an lptpipe work dir."""
-    check_work_dir(Path(work_dir))
+    check_folder_target(Path(work_dir), "--work")
     path = Path(work_dir) / RUN_CONFIG_NAME
     try:
         text = path.read_text(encoding="utf-8")
