@@ -28,7 +28,7 @@ from lptpipe.model.box_ops import box_iou
 from lptpipe.model.config import load_model_config
 from lptpipe.model.matcher import MaxIoUMatcher
 from lptpipe.model.preprocess import resize_panoptic
-from lptpipe.model.sample import triplet_sample
+from lptpipe.training.sample import triplet_sample
 from lptpipe.model.targets import build_target
 from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.taxonomy import THING_CLASSES, load_taxonomy

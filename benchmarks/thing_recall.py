@@ -1,6 +1,6 @@
 """Where a checkpoint loses thing instances: proposal, detection, class, score, the fusion's overlap filter, its mask.
 
-Each keyframe's triplet is built as training builds it (lptpipe.model.sample.triplet_sample, the [project]
+Each keyframe's triplet is built as training builds it (lptpipe.training.sample.triplet_sample, the [project]
 defaults), the ground truth shrunk to the network's input size as its training targets are, and the network's
 detections and fusion are read apart (EfficientLPT.detect / fuse); lptpipe.model.thing_recall says what each
 column counts.
@@ -29,7 +29,7 @@ from lptpipe.model.checkpoint import load_checkpoint
 from lptpipe.model.flip_test import mirror_range_image
 from lptpipe.model.preprocess import prepare_image, resize_panoptic
 from lptpipe.model.range_gate import input_ranges
-from lptpipe.model.sample import triplet_sample
+from lptpipe.training.sample import triplet_sample
 from lptpipe.model.thing_recall import COUNTS, ThingRecall
 from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.taxonomy import load_taxonomy

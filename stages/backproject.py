@@ -13,7 +13,7 @@ import numpy as np
 import pyarrow as pa
 
 from lptpipe.geometry.knn import check_knn_params, knn_vote
-from lptpipe.inference.panoptic import panoptic_ids
+from lptpipe.panoptic_image import panoptic_ids
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.stage import Stage, StageContext
 from stages import infer, project

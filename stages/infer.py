@@ -17,7 +17,7 @@ from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import range_image
 from lptpipe.inference.backend import InferenceBackend, TripletInput
 from lptpipe.inference.oracle import OracleBackend, check_input_size
-from lptpipe.inference.panoptic import PanopticImage
+from lptpipe.panoptic_image import PanopticImage
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.stage import Stage, StageContext
 from stages import accumulate, project

@@ -6,7 +6,7 @@ import pytest
 from lptpipe.geometry.accumulate import MemberScan, merge_scans, triplet_members
 from lptpipe.geometry.transforms import make_transform, yaw_to_quaternion
 from lptpipe.inference.oracle import oracle_panoptic, oracle_rng
-from lptpipe.inference.panoptic import panoptic_ids
+from lptpipe.panoptic_image import panoptic_ids
 
 SENSOR = make_transform([0.94, 0.0, 1.84], yaw_to_quaternion(-np.pi / 2))
 

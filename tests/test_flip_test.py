@@ -10,7 +10,7 @@ import torch
 
 from lptpipe.geometry.transforms import yaw_mirror_transform
 from lptpipe.model.flip_test import merge_detections, merge_mirrored, mirror_range_image, unmirror_detection
-from lptpipe.model.sample import triplet_sample
+from lptpipe.training.sample import triplet_sample
 
 
 def detection(boxes, scores, labels, masks=None):

@@ -18,14 +18,14 @@ from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.model_backend import ModelBackend, prediction_to_native, resolve_checkpoint
-from lptpipe.inference.panoptic import compact_instances
+from lptpipe.panoptic_image import compact_instances
 from lptpipe.model.checkpoint import load_checkpoint, save_checkpoint
 from lptpipe.model.config import load_model_config
 from lptpipe.model.efficientlpt import PanopticPrediction, build_efficientlpt
 from lptpipe.model.flip_test import mirror_range_image, unmirror_detection
 from lptpipe.model.normalisation import normalisation_from_images
 from lptpipe.model.preprocess import prepare_image
-from lptpipe.model.sample import triplet_sample
+from lptpipe.training.sample import triplet_sample
 from lptpipe.pipeline.params import load_stage_defaults
 
 SCENE = "scene-0103"

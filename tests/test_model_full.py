@@ -34,7 +34,7 @@ from lptpipe.model.preprocess import (
     resize_labels,
     resize_panoptic,
 )
-from lptpipe.model.sample import triplet_sample
+from lptpipe.training.sample import triplet_sample
 from lptpipe.model.semantic_loss import IGNORE_LABEL
 from lptpipe.model.targets import TrainingTarget, build_target, fill_mask_gaps
 from lptpipe.pipeline.params import load_stage_defaults

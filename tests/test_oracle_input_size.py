@@ -12,7 +12,7 @@ from lptpipe.geometry.accumulate import MemberScan, merge_scans, triplet_members
 from lptpipe.geometry.projection import ProjectionParams, project_points
 from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.oracle import OracleBackend, check_input_size, oracle_panoptic, oracle_rng
-from lptpipe.inference.panoptic import compact_instances
+from lptpipe.panoptic_image import compact_instances
 from lptpipe.pipeline.params import load_stage_defaults
 
 PARAMS = ProjectionParams.from_mapping(load_stage_defaults()["project"])

@@ -9,7 +9,7 @@ from typing import Protocol
 
 import numpy as np
 
-from lptpipe.inference.panoptic import PanopticImage
+from lptpipe.panoptic_image import PanopticImage
 
 
 @dataclass(frozen=True)

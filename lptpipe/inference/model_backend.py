@@ -25,7 +25,7 @@ import lptpipe
 from lptpipe.device import parse_torch_device, usable_device
 from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
-from lptpipe.inference.panoptic import PanopticImage
+from lptpipe.panoptic_image import PanopticImage
 from lptpipe.model.checkpoint import load_checkpoint, read_checkpoint_config, read_checkpoint_metadata
 from lptpipe.model.efficientlpt import EfficientLPT, PanopticPrediction
 from lptpipe.model.flip_test import mirror_range_image

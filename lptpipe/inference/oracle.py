@@ -19,7 +19,7 @@ import numpy as np
 
 from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
-from lptpipe.inference.panoptic import PanopticImage
+from lptpipe.panoptic_image import PanopticImage
 from lptpipe.taxonomy import LABEL_DIVISOR, load_taxonomy
 
 

@@ -5,10 +5,10 @@ Composition (one concept per file, parts joined by constructor arguments):
 - normalisation.py: per-channel range-image statistics, kept with a checkpoint.
 - preprocess.py: native range image / labels <-> network input size (the one path of training and inference).
 - targets.py: TrainingTarget (semantic channels, thing boxes, labels, masks) from a panoptic image.
-- sample.py: triplet_sample, a training sample built exactly as the pipeline builds its inputs.
 - efficientlpt.py: EfficientLPT = dense part (dense.py: PCM + EfficientNet, REN, range-aware FPN, semantic head)
   + RPN (rpn.py) + Hybrid Task Cascade with semantic feedback (htc.py) + panoptic fusion (fusion.py);
   build_efficientlpt(config, normalisation).
 - checkpoint.py: safetensors checkpoints with the config and normalisation in their metadata.
-The infer stage's backend that runs a checkpoint is lptpipe/inference/model_backend.py.
+The infer stage's backend that runs a checkpoint is lptpipe/inference/model_backend.py; a training sample is
+built by lptpipe/training/sample.py.
 """

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from lptpipe.inference.panoptic import PanopticImage, compact_instances
+from lptpipe.panoptic_image import PanopticImage, compact_instances
 from lptpipe.model.normalisation import NUM_CHANNELS, Normalisation
 
 

@@ -1,7 +1,7 @@
 """Training samples: every (scene, keyframe) triplet of a split, projected exactly as the pipeline projects it.
 
 A sample is the accumulated triplet t-2..t (fewer members at the start of a scene) built by
-lptpipe.model.sample.triplet_sample (the pipeline's merge_scans, project_points with the [project]
+lptpipe.training.sample.triplet_sample (the pipeline's merge_scans, project_points with the [project]
 parameters and oracle_panoptic), normalised and resized by prepare_image / resize_panoptic to the
 network's input size, and turned into a TrainingTarget by build_target.
 
@@ -24,6 +24,7 @@ from lptpipe.data.nuscenes import NuScenesReader, Scene
 from lptpipe.errors import DatasetError
 from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.geometry.transforms import yaw_mirror_transform
+from lptpipe.training.sample import triplet_sample
 
 # Splits whose scenes have no panoptic ground truth in any nuScenes release.
 SPLITS_WITHOUT_GROUND_TRUTH = ("test",)
@@ -166,8 +167,6 @@ class TripletDataset(torch.utils.data.Dataset):
     def triplet(self, index: int, view: np.ndarray | None = None):
         """(native image (5, H, W), PanopticImage (H, W)) of sample `index`: the pipeline's own triplet,
         its points moved by the 4x4 `view` first where one is given."""
-        from lptpipe.model.sample import triplet_sample
-
         key = self.keys[index]
         return triplet_sample(
             self._scene(key.scene), key.keyframe, self.projection, num_scans=self.num_scans, view=view

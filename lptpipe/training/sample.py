@@ -16,7 +16,7 @@ from lptpipe.geometry.accumulate import MemberScan, merge_scans, triplet_members
 from lptpipe.geometry.projection import ProjectionParams, project_points
 from lptpipe.geometry.transforms import transform_points
 from lptpipe.inference.oracle import oracle_panoptic, oracle_rng
-from lptpipe.inference.panoptic import PanopticImage
+from lptpipe.panoptic_image import PanopticImage
 
 # Seed of the instance renumbering when no generator is given (the infer stage's default oracle seed).
 DEFAULT_ORACLE_SEED = 0
