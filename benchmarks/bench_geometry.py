@@ -24,10 +24,14 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+# The references are the ones tests/test_projection.py and tests/test_knn.py compare against.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import numba
 import numpy as np

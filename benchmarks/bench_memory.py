@@ -24,7 +24,8 @@ from pathlib import Path
 CHILD = r"""
 import json, re, sys, time
 from pathlib import Path
-from lptpipe.workdir import RunSettings, execute, record_settings
+from lptpipe.pipeline.run_config import RunSettings, record_settings
+from lptpipe.workdir import execute
 data, work = sys.argv[1], Path(sys.argv[2])
 settings = RunSettings(dataroot=data, version="v1.0-mini", scenes=("scene-0061",), overrides=("infer.backend=oracle",))
 record_settings(work, settings)

@@ -35,8 +35,8 @@ CHILD_FLAG = "--child"
 def _samples(dataroot: str, keyframes: tuple[int, ...]):
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.geometry.projection import ProjectionParams
-    from lptpipe.training.sample import triplet_sample
     from lptpipe.pipeline.params import load_stage_defaults
+    from lptpipe.training.sample import triplet_sample
 
     scene = NuScenesReader(dataroot, "v1.0-mini").scene("scene-0061")
     params = ProjectionParams.from_mapping(load_stage_defaults()["project"])

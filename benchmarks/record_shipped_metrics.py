@@ -27,8 +27,9 @@ from lptpipe.data.nuscenes import NuScenesReader  # noqa: E402
 from lptpipe.data.synth import make_dataset  # noqa: E402
 from lptpipe.evaluation.evaluate import evaluate  # noqa: E402
 from lptpipe.inference.model_backend import DEFAULT_CHECKPOINT  # noqa: E402
+from lptpipe.pipeline.run_config import RunSettings, record_settings  # noqa: E402
 from lptpipe.training.checkpointing import sha256  # noqa: E402
-from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings  # noqa: E402
+from lptpipe.workdir import WorkDirPredictions, execute  # noqa: E402
 
 KEYS = ("PAT", "PQ", "TQ", "PTQ", "LSTQ", "mIoU")
 # One work folder, in this order: the gate reruns infer and after it, the vote only stitch.

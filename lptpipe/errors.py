@@ -9,13 +9,17 @@ class LptpipeError(Exception):
     """Base of every error the command line prints as a message instead of a traceback."""
 
 
-class DatasetError(LptpipeError):
-    """A dataset file is missing or malformed. The message names the file and the problem."""
+class PathError(LptpipeError):
+    """A problem with one file or folder: the message is "<path>: <problem>"."""
 
     def __init__(self, path: str | Path, problem: str) -> None:
         self.path = Path(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
+
+
+class DatasetError(PathError):
+    """A dataset file is missing or malformed."""
 
 
 class ConfigError(LptpipeError):

@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import range_image
 from lptpipe.inference.backend import InferenceBackend, TripletInput
-from lptpipe.inference.oracle import OracleBackend, check_input_size
+from lptpipe.inference.oracle import OracleBackend
+from lptpipe.inference.params import InferParams
 from lptpipe.panoptic_image import PanopticImage
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.stage import Stage, StageContext
@@ -31,100 +31,36 @@ SCHEMA = pa.schema(
     ]
 )
 
-BACKENDS = ("oracle", "model")
 
-
-def backend_name(params: Mapping[str, Any]) -> str:
-    """infer.backend, one of BACKENDS (ConfigError otherwise)."""
-    backend = params["backend"]
-    if backend not in BACKENDS:
-        raise ConfigError(f"infer.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    return backend
-
-
-# The fusion constants a run may change without retraining (the fusion has no weights): the two whose values in
-# EfficientLPT are not known (docs/architecture.md section 8); the checkpoints carry EfficientLPS's 0.0 and 0.1.
-FUSION_OVERRIDES = ("score_thresh", "overlap_thresh")
-
-
-def fusion_overrides(params: Mapping[str, Any]) -> dict[str, float]:
-    """infer.fusion_<name> = [] (the checkpoint's) or [value in [0, 1]] for each of FUSION_OVERRIDES."""
-    out = {}
-    for name in FUSION_OVERRIDES:
-        key = f"fusion_{name}"
-        value = params[key]
-        if isinstance(value, list | tuple) and len(value) == 0:
-            continue
-        if (
-            not isinstance(value, list | tuple)
-            or len(value) != 1
-            or isinstance(value[0], bool)
-            or not isinstance(value[0], int | float)
-            or not 0.0 <= value[0] <= 1.0
-        ):
-            raise ConfigError(f"infer.{key} must be [] (the checkpoint's) or one value in [0, 1], got {value!r}")
-        out[name] = float(value[0])
-    return out
-
-
-def range_gate(params: Mapping[str, Any]) -> dict[str, float]:
-    """infer.range_gate and infer.range_gate_fill_width, metres >= 0 (range_gate 0: the network's own masks), as
-    PanopticFusion's range_gate and range_gate_fill_width; ConfigError otherwise."""
-    out = {}
-    for key in ("range_gate", "range_gate_fill_width"):
-        value = params[key]
-        if isinstance(value, bool) or not isinstance(value, int | float) or not 0.0 <= value < float("inf"):
-            raise ConfigError(f"infer.{key} must be a length in metres >= 0, got {value!r}")
-        out[key] = float(value)
-    return out
-
-
-def flip_test(params: Mapping[str, Any]) -> bool:
-    """infer.flip_test, true or false (ConfigError otherwise)."""
-    value = params["flip_test"]
-    if not isinstance(value, bool):
-        raise ConfigError(f"infer.flip_test must be true or false, got {value!r}")
-    return value
-
-
-def make_backend(params: Mapping[str, Any], resources: PipelineResources) -> InferenceBackend:
-    if backend_name(params) == "oracle":
-        return OracleBackend(seed=int(params["seed"]), input_size=check_input_size(params["oracle_input_size"]))
+def make_backend(params: InferParams, resources: PipelineResources) -> InferenceBackend:
+    if params.backend == "oracle":
+        return OracleBackend(seed=params.seed, input_size=params.oracle_input_size)
     from lptpipe.inference.model_backend import ModelBackend
 
     return ModelBackend.from_checkpoint(
         resources.checkpoint,
-        device=str(params["device"]),
-        autocast=bool(params["autocast"]),
-        fusion=fusion_overrides(params),
-        range_gate=range_gate(params),
-        flip_test=flip_test(params),
+        device=params.device,
+        autocast=params.autocast,
+        fusion=params.fusion_overrides(),
+        range_gate={"range_gate": params.range_gate, "range_gate_fill_width": params.range_gate_fill_width},
+        flip_test=params.flip_test,
     )
 
 
-def check_params(params: Mapping[str, Any]) -> None:
-    """backend, batch_size, the oracle's seed and (for the network) a device and autocast that go together;
-    whether this machine has the device is asked when the backend is made, so that a run made on a GPU resumes
-    its later stages on a CPU machine."""
-    backend = backend_name(params)
-    batch_size = params["batch_size"]
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ConfigError(f"infer.batch_size must be at least 1, got {batch_size!r}")
-    seed = params["seed"]
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"infer.seed must be an integer >= 0, got {seed!r}")
-    check_input_size(params["oracle_input_size"])
-    fusion_overrides(params)  # the oracle ignores them, but a value out of range is wrong on any backend
-    range_gate(params)
-    flip_test(params)
-    if backend == "model":
+def check_params(params: Mapping[str, Any]) -> InferParams:
+    """The [infer] parameters, and for the network a device and autocast that go together; whether this machine
+    has the device is asked when the backend is made, so that a run made on a GPU resumes its later stages on a
+    CPU machine. The oracle ignores the fusion settings, but a wrong one is refused on either backend."""
+    infer = InferParams.from_mapping(params)
+    if infer.backend == "model":
         from lptpipe.inference.model_backend import parse_device
 
-        parse_device(str(params["device"]), bool(params["autocast"]))
+        parse_device(infer.device, infer.autocast)
+    return infer
 
 
 def inputs(scene: str, params: Mapping[str, Any], resources: PipelineResources) -> list[Path]:
-    if backend_name(params) == "oracle":
+    if InferParams.from_mapping(params).backend == "oracle":
         return table_files(resources) + keyframe_label_files(scene, resources)
     from lptpipe.inference.model_backend import resolve_checkpoint
 
@@ -197,9 +133,9 @@ def _triplets(ctx: StageContext, needs_gt: bool) -> Iterator[TripletInput]:
 
 
 def run(ctx: StageContext) -> None:
-    check_params(ctx.params)
-    backend = make_backend(ctx.params, ctx.resources)
-    batch_size = int(ctx.params["batch_size"])
+    params = check_params(ctx.params)
+    backend = make_backend(params, ctx.resources)
+    batch_size = params.batch_size
     num = len(ctx.resources.scene(ctx.scene).keyframes)
     with RowGroupWriter(ctx.output, SCHEMA) as out:
         batch: list[TripletInput] = []

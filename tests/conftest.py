@@ -11,28 +11,23 @@
   copied, the big scan and label files hard-linked, or copied where links are impossible) and returns
   the new dataroot. Break that copy freely. Rewrite a hard-linked file by replacing it (write a new file
   and rename, or unlink first), never by writing into it, which would change the shared original.
-- `cli(*args)`: (exit code, output) of an lptpipe command; `load_benchmark(name)`: benchmarks/<name>.py as a
-  module (the benchmarks are scripts, not a package), executed once per test process.
+- `cli(*args)`: (exit code, output) of an lptpipe command.
 - `assert_same_as_devkit(ours, theirs)`: two metric JSON trees equal to the last bit, keys in the same order.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import os
 import shutil
-import sys
 from collections.abc import Callable
 from pathlib import Path
-from types import ModuleType
 
 import pytest
 
 from lptpipe.data.nuscenes import NuScenesReader
 
 MINI_FIXTURE = {"version": "v1.0-mini", "seed": 0, "keyframes": 5, "traffic": "normal"}
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 def cli(*args: object) -> tuple[int, str]:
@@ -69,24 +64,6 @@ def assert_same_as_devkit(ours: dict, theirs: dict, path: str = "") -> int:
         assert math.isnan(a) if math.isnan(b) else abs(a - b) <= tol, f"{path}/{k}: ours {a!r}, devkit {b!r}"
         n += 1
     return n
-
-
-def load_benchmark(name: str) -> ModuleType:
-    """benchmarks/<name>.py as the module `name`, executed once; its sibling scripts importable while it loads."""
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # before executing it: dataclasses and numba look their module up there
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        spec.loader.exec_module(module)
-    except BaseException:
-        del sys.modules[name]
-        raise
-    finally:
-        sys.path.remove(str(BENCHMARKS))
-    return module
 
 
 @pytest.fixture(scope="session", autouse=True)

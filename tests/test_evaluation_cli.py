@@ -120,7 +120,7 @@ def test_an_out_that_cannot_be_written_stops_before_scoring(mini_root, mini_read
     results = tmp_path / "results"
     _write(results, mini_reader)
     scored = []
-    monkeypatch.setattr(importlib.import_module("lptpipe.evaluation.evaluate"), "score",
+    monkeypatch.setattr(importlib.import_module("lptpipe.evaluation.evaluate"), "fed_evaluator",
                         lambda *a, **k: scored.append(1))
     folder = tmp_path / "outdir"
     folder.mkdir()

@@ -7,14 +7,12 @@ import inspect
 
 import numpy as np
 import pytest
-from conftest import load_benchmark
+import reference_geometry as ref
 
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.knn import inverse_gaussian_weights, knn_vote
 from lptpipe.geometry.projection import ProjectionParams, project_points
 from lptpipe.manifests import load_manifest
-
-ref = load_benchmark("reference_geometry")
 
 # A 3 x 3 scene around the centre pixel. With window 3 and sigma 1 the weights 1 - G are 0.796 (centre),
 # 0.876 (edges) and 0.925 (corners), so for a point at 10 m in the centre pixel:

@@ -18,15 +18,15 @@ from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.model_backend import ModelBackend, prediction_to_native, resolve_checkpoint
-from lptpipe.panoptic_image import compact_instances
 from lptpipe.model.checkpoint import load_checkpoint, save_checkpoint
 from lptpipe.model.config import load_model_config
 from lptpipe.model.efficientlpt import PanopticPrediction, build_efficientlpt
-from lptpipe.model.flip_test import mirror_range_image, unmirror_detection
+from lptpipe.model.flip_inference import flip_range_image, unflip_detection
 from lptpipe.model.normalisation import normalisation_from_images
 from lptpipe.model.preprocess import prepare_image
-from lptpipe.training.sample import triplet_sample
+from lptpipe.panoptic_image import compact_instances
 from lptpipe.pipeline.params import load_stage_defaults
+from lptpipe.training.sample import triplet_sample
 
 SCENE = "scene-0103"
 STAGES = ("accumulate", "project", "infer", "backproject", "segregate", "stitch")
@@ -198,7 +198,8 @@ def check_infer_output(work: Path, samples) -> int:
 
 
 def test_model_backend_through_the_pipeline(mini_root: Path, samples, checkpoint: Path, tmp_path: Path) -> None:
-    from lptpipe.workdir import RunSettings, execute
+    from lptpipe.pipeline.run_config import RunSettings
+    from lptpipe.workdir import execute
 
     checkpoint = Path(shutil.copy(checkpoint, tmp_path / "model.safetensors"))  # this test rewrites it
     first, second = tmp_path / "first", tmp_path / "second"
@@ -254,25 +255,25 @@ def test_the_range_gate_redraws_masks_for_a_run(samples, checkpoint: Path) -> No
         ModelBackend.from_checkpoint(str(checkpoint), range_gate={"depth": 1.0})
 
 
-def test_mirror_is_its_own_inverse_through_the_network(samples, checkpoint: Path) -> None:
-    """The mirror test of the mirrored scan is the mirror test of the scan, mirrored: both views are treated
+def test_the_flip_is_its_own_inverse_through_the_network(samples, checkpoint: Path) -> None:
+    """The flip test of the flipped scan is the flip test of the scan, flipped: both views are treated
     alike and the merge flips back to the right coordinates."""
     model = load_checkpoint(checkpoint).eval()
     native = samples[1][0]
     image = prepare_image(native, model.normalisation, model.input_size)[None]
-    mirrored = prepare_image(mirror_range_image(native), model.normalisation, model.input_size)[None]
+    flipped = prepare_image(flip_range_image(native), model.normalisation, model.input_size)[None]
     with torch.no_grad():
-        logits, (found,) = model.detect_mirrored(image, mirrored)
-        logits_m, (found_m,) = model.detect_mirrored(mirrored, image)
+        logits, (found,) = model.detect_flipped(image, flipped)
+        logits_m, (found_m,) = model.detect_flipped(flipped, image)
     assert found["boxes"].shape[0] > 0
     torch.testing.assert_close(logits, logits_m.flip(-1), atol=1e-4, rtol=1e-4)
-    back = unmirror_detection(found_m, model.input_size[1])
+    back = unflip_detection(found_m, model.input_size[1])
     order, order_m = torch.argsort(found["scores"]), torch.argsort(back["scores"])
     torch.testing.assert_close(found["scores"][order], back["scores"][order_m], atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(found["boxes"][order], back["boxes"][order_m], atol=1e-3, rtol=1e-4)
 
 
-def test_the_mirror_test_merges_both_views_for_a_run(samples, checkpoint: Path) -> None:
+def test_the_flip_test_merges_both_views_for_a_run(samples, checkpoint: Path) -> None:
     batch = triplet_inputs(samples, [1, 4])
     plain = ModelBackend.from_checkpoint(str(checkpoint), fusion={"overlap_thresh": 1.0})
     both = ModelBackend.from_checkpoint(str(checkpoint), fusion={"overlap_thresh": 1.0}, flip_test=True)

@@ -14,7 +14,7 @@ from torch import nn
 from lptpipe.model.dense import DenseOutput, EfficientLPTDense, efficientlpt_dense
 from lptpipe.model.efficientnet import EfficientNetFeatures, range_encoder
 from lptpipe.model.fpn import TwoWayFPN
-from lptpipe.model.range_aware_fpn import RangeAwareFPN, RangeGate
+from lptpipe.model.range_aware_fpn import RangeAwareFPN, RangeAwareGate
 from lptpipe.model.semantic_head import SemanticHead
 from lptpipe.model.semantic_loss import semantic_ohem_loss
 
@@ -47,7 +47,7 @@ def pyramid_inputs(channels: tuple[int, ...], height: int, width: int, seed: int
 
 def test_two_way_fpn_count_and_init() -> None:
     fpn = TwoWayFPN(B5_FPN_IN, 256)
-    assert count(fpn) == 3_557_376  # architecture.md: ~3.56 M
+    assert count(fpn) == 3_557_376  # the paper: ~3.56 M (docs/method.md, "Parameter counts")
     assert abs(count(fpn) - 3.56e6) / 3.56e6 < 0.01
     for conv in (m for m in fpn.modules() if isinstance(m, nn.Conv2d)):
         fan_in = conv.in_channels * conv.kernel_size[0] * conv.kernel_size[1]
@@ -74,7 +74,7 @@ def test_two_way_fpn_wiring() -> None:
 
 
 def test_range_gate_blends_fused_and_pyramid_features() -> None:
-    gate = RangeGate(6, 3).eval()
+    gate = RangeAwareGate(6, 3).eval()
     p, r = seeded(1, 6, 4, 5, seed=1), seeded(1, 3, 4, 5, seed=2)
     with torch.no_grad():
         fused = gate.range_conv(torch.cat((p, r), dim=1))
@@ -101,7 +101,7 @@ def test_range_aware_fpn_count_and_shapes() -> None:
 
 def test_semantic_head_counts() -> None:
     eps_style = SemanticHead(19, range_guided=False)
-    assert count(eps_style) == 1_206_547  # architecture.md: EPS-style head, 19 classes, ~1.2 M
+    assert count(eps_style) == 1_206_547  # the paper: EPS-style head, 19 classes, ~1.2 M
     assert abs(count(eps_style) - 1.2e6) / 1.2e6 < 0.01
     lps = SemanticHead(16)
     assert count(lps) == 1_394_464

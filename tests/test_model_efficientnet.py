@@ -60,7 +60,7 @@ def test_tf_same_padding_puts_the_odd_pixel_after() -> None:
 
 def test_b5_with_pcm_matches_the_published_count_and_feature_channels() -> None:
     backbone = efficientnet_features("b5", 5, proximity_range_stats=(12.0, 12.0))
-    # Exact count of this builder; architecture.md section 10 gives ~23.17 M.
+    # Exact count of this builder; the paper gives ~23.17 M (docs/method.md, "Parameter counts").
     assert count(backbone) == 23_170_512
     assert abs(count(backbone) - 23.17e6) / 23.17e6 < 0.01
     assert backbone.out_channels == (40, 64, 176, 2048)
@@ -72,7 +72,7 @@ def test_b5_with_pcm_matches_the_published_count_and_feature_channels() -> None:
 def test_range_encoder_channels_and_count() -> None:
     ren = range_encoder()
     assert ren.out_channels == (8, 8, 16, 128)
-    assert count(ren) == 28_848  # architecture.md: ~0.029 M
+    assert count(ren) == 28_848  # the paper: ~0.029 M
     assert ren.conv_stem.weight.shape == (8, 1, 3, 3)
     outs = ren(torch.randn(1, 1, 64, 256))
     assert [tuple(o.shape[1:]) for o in outs] == [(8, 16, 64), (8, 8, 32), (16, 4, 16), (128, 2, 8)]

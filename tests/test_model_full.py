@@ -34,11 +34,11 @@ from lptpipe.model.preprocess import (
     resize_labels,
     resize_panoptic,
 )
-from lptpipe.training.sample import triplet_sample
 from lptpipe.model.semantic_loss import IGNORE_LABEL
 from lptpipe.model.targets import TrainingTarget, build_target, fill_mask_gaps
 from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.taxonomy import load_taxonomy
+from lptpipe.training.sample import triplet_sample
 
 LITE = "efficientlpt-lite"
 CAR, PEDESTRIAN = 4, 7  # challenge ids
@@ -316,7 +316,8 @@ class _Context:
 
 def test_triplet_sample_is_what_the_infer_stage_feeds_a_backend(mini_root: Path, mini_reader, tmp_path) -> None:
     # One code path: the pipeline's accumulate + project and the oracle give the same image and labels.
-    from lptpipe.workdir import RunSettings, execute
+    from lptpipe.pipeline.run_config import RunSettings
+    from lptpipe.workdir import execute
     from stages import infer
     from stages.common import PipelineResources
 
@@ -474,7 +475,7 @@ with torch.no_grad():
     dense = model.dense(image)
     proposals, _ = model.rpn(dense.pyramid, config.input_size)
     detections = model.roi_heads(dense.pyramid, proposals, dense.semantic_feature, config.input_size)
-    prediction = model._fuse(dense.semantic_logits[0], detections[0])
+    prediction = model.panoptic_prediction(dense.semantic_logits[0], detections[0])
 seconds = time.perf_counter() - start
 shapes = {k: list(v.shape) for k, v in {**dense.pyramid, **dense.range_features}.items()}
 shapes["logits"] = list(dense.semantic_logits.shape)

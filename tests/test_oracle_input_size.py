@@ -11,7 +11,8 @@ from lptpipe.errors import ConfigError
 from lptpipe.geometry.accumulate import MemberScan, merge_scans, triplet_members
 from lptpipe.geometry.projection import ProjectionParams, project_points
 from lptpipe.inference.backend import TripletInput
-from lptpipe.inference.oracle import OracleBackend, check_input_size, oracle_panoptic, oracle_rng
+from lptpipe.inference.oracle import OracleBackend, oracle_panoptic, oracle_rng
+from lptpipe.inference.params import InferParams
 from lptpipe.panoptic_image import compact_instances
 from lptpipe.pipeline.params import load_stage_defaults
 
@@ -91,5 +92,5 @@ def test_at_half_size_every_point_takes_the_label_its_block_keeps(triplet):
 @pytest.mark.parametrize("value", [[64], [0, 1024], [64.0, 1024.0], [64, 1024, 3], "64x1024", [True, 1024]])
 def test_a_bad_input_size_is_a_config_error_naming_the_parameter(value):
     with pytest.raises(ConfigError, match=r"infer\.oracle_input_size must be \[\] \(the native size\) or \[height"):
-        check_input_size(value)
-    assert check_input_size([]) is None and check_input_size([64, 1024]) == (64, 1024)
+        InferParams.from_mapping({"oracle_input_size": value})
+    assert InferParams.from_mapping({"oracle_input_size": [64, 1024]}).oracle_input_size == (64, 1024)

@@ -262,7 +262,7 @@ def test_submit_names_every_bad_argument_at_once(oracle_run, tmp_path):
 
 
 def test_a_second_submit_into_a_folder_being_written_is_refused_and_writes_nothing(oracle_run, tmp_path):
-    from lptpipe.pipeline.lock import FolderItselfLock
+    from lptpipe.locks import FolderItselfLock
 
     results = tmp_path / "results"
     submit = ["submit", "--work", oracle_run, "--split", "mini_val", "--out", results]
@@ -600,7 +600,7 @@ def test_oracle_ceiling_at_each_traffic_level(traffic, tmp_path):
 
 
 def test_a_zombie_holds_no_lock():
-    from lptpipe.pipeline.lock import pid_alive
+    from lptpipe.locks import pid_alive
 
     child = subprocess.Popen([sys.executable, "-c", "pass"])
     deadline = time.monotonic() + 30
@@ -614,12 +614,13 @@ def test_a_zombie_holds_no_lock():
 
 def test_ctrl_c_says_what_is_kept(oracle_run, monkeypatch, capsys):
     import lptpipe.cli
-    import lptpipe.workdir
+    import lptpipe.pipeline.run_config
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(lptpipe.workdir, "load_settings", interrupted)  # Ctrl-C inside a command, through typer
+    # Ctrl-C inside a command, through typer
+    monkeypatch.setattr(lptpipe.pipeline.run_config, "load_settings", interrupted)
     monkeypatch.setattr(sys, "argv", ["lptpipe", "status", "--work", str(oracle_run)])
     with pytest.raises(SystemExit) as exit_info:
         lptpipe.cli.main()

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from lptpipe.errors import ConfigError
-from lptpipe.pipeline.params import apply_overrides, load_stage_defaults, split_override
+from lptpipe.overrides import apply_overrides, split_override
+from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.pipeline.plan import check_stage_params
 from stages import STAGES
 
@@ -148,8 +149,8 @@ def test_each_stage_checks_its_parameters_before_any_scene_runs(override, messag
     assert message in str(raised.value)
 
 
-def test_the_mirror_test_setting_must_be_a_bool_wherever_it_comes_from():
-    assert load_stage_defaults()["infer"]["flip_test"] is False  # the method has no mirror test
+def test_the_flip_test_setting_must_be_a_bool_wherever_it_comes_from():
+    assert load_stage_defaults()["infer"]["flip_test"] is False  # the method has no flip test
     with pytest.raises(ConfigError, match=r"infer\.flip_test='1': expected a bool"):
         apply_overrides(load_stage_defaults(), ["infer.flip_test=1"])
     params = load_stage_defaults()

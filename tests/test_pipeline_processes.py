@@ -21,6 +21,7 @@ from test_pipeline_toys import (
     toy_params,
 )
 
+from lptpipe.locks import FolderLock
 from lptpipe.pipeline.runner import run_pipeline
 from lptpipe.pipeline.status import work_status
 
@@ -110,15 +111,18 @@ def test_a_second_run_on_a_held_scene_fails_it_at_once(toy):
     tmp_path, res = toy
     process = driver(tmp_path, "--scene", "scene-0001", "--hold", "scene-0001", "numbers")
     wait_for(tmp_path / "hold" / "started", process)
+    refused = FolderLock.attempts_refused
     try:
-        start = time.monotonic()
         second = run_here(tmp_path, res)
-        elapsed = time.monotonic() - start
+        holder_still_running = process.poll() is None
         table = work_status(tmp_path / "work", scenes=["scene-0001"])
     finally:
         (tmp_path / "hold" / "release").touch()
     out, err = process.communicate(timeout=60)
-    assert elapsed < 10
+    # The second run ended while the first still held the scene, so it did not wait for it; and it tried the
+    # lock once, so it did not poll.
+    assert holder_still_running
+    assert FolderLock.attempts_refused == refused + 1
     assert second.scene("scene-0001").error.startswith(
         f"scene scene-0001 is being processed by another lptpipe run (pid {process.pid}, started ")
     assert second.scene("scene-0002").ok and second.scene("scene-0003").ok

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -32,6 +31,7 @@ from test_pipeline_toys import (
 )
 
 from lptpipe.errors import ConfigError
+from lptpipe.locks import FolderLock
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.fingerprint import DigestCache
 from lptpipe.pipeline.lock import SceneLock
@@ -355,11 +355,11 @@ def test_a_locked_scene_fails_at_once_and_is_left_alone(toy):
     run(tmp_path, res)
     scene_dir = tmp_path / "work" / "scene-0002"
     entry = (scene_dir / "manifest.json").read_bytes()
+    refused = FolderLock.attempts_refused
     with SceneLock(scene_dir, "scene-0002"):
-        start = time.monotonic()
         result = run(tmp_path, res, overrides=["square.offset=5"])
-        elapsed = time.monotonic() - start
-    assert elapsed < 5
+    # The run ended while the lock was held, so it did not wait for it; and it tried once, so it did not poll.
+    assert FolderLock.attempts_refused == refused + 1
     error = result.scene("scene-0002").error
     assert error.startswith("scene scene-0002 is being processed by another lptpipe run (pid ")
     assert "started 20" in error

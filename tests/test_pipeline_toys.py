@@ -22,8 +22,9 @@ import numpy as np
 import pyarrow as pa
 
 from lptpipe.errors import DatasetError
+from lptpipe.overrides import apply_overrides
 from lptpipe.pipeline.manifest import STATUS_DONE, SceneManifest
-from lptpipe.pipeline.params import apply_overrides, load_stage_defaults
+from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.result import RunResult
 from lptpipe.pipeline.runner import run_pipeline

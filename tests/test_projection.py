@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import load_benchmark
+import reference_geometry as ref
 
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import (
@@ -22,8 +22,6 @@ from lptpipe.geometry.projection import (
     range_image,
 )
 from lptpipe.manifests import load_manifest
-
-ref = load_benchmark("reference_geometry")
 
 # 10 degrees per row from +10 down to -30, 60 degrees per column with forward at the left edge of col 3.
 # Test directions stay off the pixel borders, where float32 rounding decides.

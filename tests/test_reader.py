@@ -3,7 +3,6 @@
 import json
 import os
 import re
-import time
 
 import numpy as np
 import pytest
@@ -123,20 +122,24 @@ def test_points_and_labels_agree_with_the_devkit(mini_reader, devkit, mini_root)
             assert (labels[stuff] % 1000 == 0).all()
 
 
-def test_index_cache_makes_the_second_open_fast(mini_root, tmp_path, monkeypatch):
+def _index_counts() -> tuple[int, int]:
+    return NuScenesReader.index_builds, NuScenesReader.index_cache_loads
+
+
+def test_index_cache_spares_the_second_open_the_build(mini_root, tmp_path, monkeypatch):
     monkeypatch.setenv("LPTPIPE_CACHE", str(tmp_path / "cache"))
-    t0 = time.perf_counter()
+    builds, loads = _index_counts()
     first = NuScenesReader(mini_root, "v1.0-mini")
-    cold = time.perf_counter() - t0
+    assert _index_counts() == (builds + 1, loads)  # an empty cache: built once, and written
     assert list((tmp_path / "cache").glob("index-*.json"))
-    t0 = time.perf_counter()
     second = NuScenesReader(mini_root, "v1.0-mini")
-    warm = time.perf_counter() - t0
+    assert _index_counts() == (builds + 1, loads + 1)  # read from the cache, not built again
     assert second.scene_names == first.scene_names
     assert [s.token for s in second.scene("scene-0916").keyframes] == [
         s.token for s in first.scene("scene-0916").keyframes
     ]
-    assert warm < cold
+    NuScenesReader(mini_root, "v1.0-mini", use_cache=False)
+    assert _index_counts() == (builds + 2, loads + 1)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -10,8 +10,9 @@ from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.evaluation.evaluate import evaluate
 from lptpipe.inference.model_backend import DEFAULT_CHECKPOINT, resolve_checkpoint
 from lptpipe.model.checkpoint import load_checkpoint
+from lptpipe.pipeline.run_config import RunSettings, record_settings
 from lptpipe.training.checkpointing import sha256
-from lptpipe.workdir import RunSettings, WorkDirPredictions, execute, record_settings
+from lptpipe.workdir import WorkDirPredictions, execute
 
 RECORD = DEFAULT_CHECKPOINT.with_suffix(".check.json")
 

@@ -7,6 +7,7 @@ import json
 import os
 import time
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,13 @@ from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.manifests import dotted_items
 from lptpipe.submission.layout import npz_path, parse_meta_overrides, submission_json_path, submission_meta
-from lptpipe.submission.validator import Problem, check_submission_json, validate_submission
+from lptpipe.submission.validator import (
+    DecodeCounts,
+    Problem,
+    check_submission_json,
+    decode_counts,
+    validate_submission,
+)
 from lptpipe.submission.writer import SubmissionError, SubmissionWriter, encode_npz
 
 # ----------------------------------------------------------------------------------------------
@@ -366,7 +373,12 @@ def test_missing_folders(tiny_reader, tmp_path):
     assert "all 23 keyframe files of the 2 scenes of mini_val are missing" in only.message
 
 
-def test_validation_of_hundreds_of_full_size_files_is_fast(tmp_path):
+def _decode_counts_since(before: DecodeCounts) -> tuple[int, int, int]:
+    return (decode_counts.files_read - before.files_read, decode_counts.bytes_read - before.bytes_read,
+            decode_counts.np_load_decodes - before.np_load_decodes)
+
+
+def test_hundreds_of_full_size_files_are_decoded_without_np_load(tmp_path):
     # Decoding cost only: 300 files of 34,720 points, checked with the same function the validator maps.
     from lptpipe.submission.validator import check_panoptic_file
 
@@ -377,11 +389,16 @@ def test_validation_of_hundreds_of_full_size_files_is_fast(tmp_path):
         path = tmp_path / f"t{i:03d}_panoptic.npz"
         path.write_bytes(blob)
         paths.append(path)
-    start = time.perf_counter()
+    before = replace(decode_counts)
     results = [check_panoptic_file(path, 34_720) for path in paths]
-    elapsed = time.perf_counter() - start
     assert results == [[]] * 300
-    assert elapsed < 10.0, f"{elapsed:.2f} s for 300 files"
+    assert _decode_counts_since(before) == (300, 300 * len(blob), 0)
+    # An uncompressed archive is valid too, but only np.load decodes it.
+    stored = tmp_path / "stored_panoptic.npz"
+    np.savez(stored, data=lab)
+    before = replace(decode_counts)
+    assert check_panoptic_file(stored, 34_720) == []
+    assert _decode_counts_since(before) == (1, stored.stat().st_size, 1)
 
 
 # ----------------------------------------------------------------------------------------------

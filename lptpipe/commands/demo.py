@@ -49,18 +49,13 @@ def demo(
     from lptpipe.commands.eval import tq_breakdown_path, write_json
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.data.synth import make_dataset
-    from lptpipe.evaluation.evaluate import score
+    from lptpipe.evaluation.evaluate import fed_evaluator
     from lptpipe.evaluation.table import render_table, render_tq_table
     from lptpipe.inference.model_backend import check_checkpoint_fits
+    from lptpipe.pipeline.run_config import RunSettings, record_settings
     from lptpipe.submission.report import render_problems
-    from lptpipe.workdir import (
-        RunSettings,
-        WorkDirPredictions,
-        execute,
-        future_data_problem,
-        record_settings,
-        write_submission,
-    )
+    from lptpipe.workdir import WorkDirPredictions, execute, future_data_problem, write_submission
+    from stages import STAGES
 
     data, work, results = directory / "data", directory / "work", directory / "results"
     version, split = "v1.0-mini", "mini_val"
@@ -72,7 +67,7 @@ def demo(
         checkpoint=str(checkpoint.resolve()) if checkpoint else None,
         jobs=jobs,
     )
-    params = settings.checked_params()  # a bad --set stops the demo before any data is made or anything recorded
+    params = settings.checked_params(STAGES)  # a bad --set stops the demo before any data is made or anything recorded
     check_folder_target(directory, "--dir")
     check_checkpoint_fits(checkpoint, params)
     if (data / version).is_dir():
@@ -105,7 +100,7 @@ def demo(
     else:
         typer.echo(f"submission: {results} is valid ({keyframes_written} keyframes)", err=True)
 
-    evaluator = score(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking")
+    evaluator = fed_evaluator(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking")
     metrics, by_class = evaluator.result(), evaluator.tq_by_class()
     write_json(directory / "metrics.json", metrics)
     write_json(tq_breakdown_path(directory / "metrics.json"), by_class)

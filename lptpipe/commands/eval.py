@@ -68,7 +68,7 @@ def eval_command(
     import json
 
     from lptpipe.data.nuscenes import NuScenesReader
-    from lptpipe.evaluation.evaluate import score
+    from lptpipe.evaluation.evaluate import fed_evaluator
     from lptpipe.evaluation.sources import SubmissionFolder
     from lptpipe.evaluation.table import render_table, render_tq_table
     from lptpipe.submission.layout import check_task, submission_json_path
@@ -92,7 +92,8 @@ def eval_command(
         predictions = SubmissionFolder(results, split)
         source = str(results)
     else:
-        from lptpipe.workdir import WorkDirPredictions, future_data_problem, load_settings
+        from lptpipe.pipeline.run_config import load_settings
+        from lptpipe.workdir import WorkDirPredictions, future_data_problem
 
         if data is not None or version is not None:
             raise ConfigError("--work scores the dataset its run used: leave out --data and --version")
@@ -112,8 +113,8 @@ def eval_command(
             typer.echo(f"note: offline figures. {future}", err=True)
         source = str(work)
 
-    evaluator = score(reader, split, predictions, task=scored_task, min_inst_points=min_inst_points,
-                      progress=progress)
+    evaluator = fed_evaluator(reader, split, predictions, task=scored_task, min_inst_points=min_inst_points,
+                              progress=progress)
     metrics = evaluator.result()
     write_json(out, metrics)
     typer.echo(render_table(metrics, title=f"Panoptic nuScenes {scored_task}, {version} {split}, "
@@ -146,7 +147,7 @@ def write_json(path: Path, content: dict) -> None:
     """`content` as indented JSON at `path` (parents made), atomically: a reader never sees half a file."""
     import json
 
-    from lptpipe.pipeline.atomic import atomic_write_text
+    from lptpipe.atomic import atomic_write_text
 
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(content, indent=2))

@@ -21,7 +21,8 @@ def resume(
     parameters changed run again, with everything after them.
     """
     from lptpipe.inference.model_backend import check_checkpoint_fits
-    from lptpipe.workdir import execute, load_settings
+    from lptpipe.pipeline.run_config import load_settings
+    from lptpipe.workdir import execute
 
     settings = load_settings(work)
     check_checkpoint_fits(settings.checkpoint, settings.params())

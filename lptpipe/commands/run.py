@@ -11,7 +11,7 @@ from lptpipe.errors import ConfigError
 
 if TYPE_CHECKING:
     from lptpipe.pipeline.fingerprint import DigestCache
-    from lptpipe.workdir import RunSettings
+    from lptpipe.pipeline.run_config import RunSettings
 
 
 def run(
@@ -58,12 +58,13 @@ def run(
     reruns that stage and those after it. One failing scene does not stop the others: the command
     ends with a summary of what failed and why, and exits 1.
     """
-    from lptpipe.data.nuscenes import NuScenesReader
+    from lptpipe.data.nuscenes import NuScenesReader, check_scene_names
     from lptpipe.inference.model_backend import check_checkpoint_fits
     from lptpipe.manifests import official_splits
     from lptpipe.pipeline.fingerprint import DigestCache
     from lptpipe.pipeline.graph import StageGraph
-    from lptpipe.workdir import RunSettings, check_scene_names, execute, record_settings
+    from lptpipe.pipeline.run_config import RunSettings, record_settings
+    from lptpipe.workdir import execute
     from stages import STAGES
 
     if bool(scene) == bool(split):
@@ -88,7 +89,7 @@ def run(
         checkpoint=str(Path(checkpoint).resolve()) if checkpoint else None,
         jobs=jobs,
     )
-    params = settings.checked_params()  # a bad --set fails here, before anything is recorded
+    params = settings.checked_params(STAGES)  # a bad --set fails here, before anything is recorded
     if params["infer"]["backend"] == "oracle" and not reader.has_panoptic:
         raise ConfigError(
             f"{Path(data) / version}: no panoptic ground truth (panoptic.json), so the oracle backend cannot run "

@@ -17,8 +17,9 @@ def status(
     """Show, per scene and stage: done, stale (inputs or parameters changed), failed, running, interrupted
     (a run was killed there), missing (never ran, or its output was deleted or damaged), unreadable (the
     scene's manifest cannot be read)."""
+    from lptpipe.pipeline.run_config import load_settings
     from lptpipe.pipeline.status import render_status, work_status
-    from lptpipe.workdir import load_settings, pipeline_resources
+    from lptpipe.workdir import pipeline_resources
     from stages import STAGES
 
     settings = load_settings(work)

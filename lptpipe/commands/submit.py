@@ -42,13 +42,13 @@ def submit(
     the challenge forbids future data in both of its lidar tracks.
     """
     from lptpipe.data.nuscenes import NuScenesReader
+    from lptpipe.pipeline.run_config import load_settings
     from lptpipe.submission.layout import check_task, parse_meta_overrides, submission_meta
     from lptpipe.submission.report import render_problems
     from lptpipe.workdir import (
         IncompleteRunError,
         describe_unfinished,
         future_data_problem,
-        load_settings,
         unfinished_scenes,
         write_submission,
     )

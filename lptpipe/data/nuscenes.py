@@ -13,15 +13,16 @@ import hashlib
 import json
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
+from lptpipe.atomic import atomic_write_text
 from lptpipe.data.npz import MissingKeyError, read_npz_array
-from lptpipe.errors import DatasetError
+from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.geometry.transforms import make_transform
 from lptpipe.manifests import official_splits
 
@@ -424,6 +425,12 @@ class NuScenesReader:
     >>> cloud = scene.keyframes[0].load_points()
     """
 
+    # How this process's readers got their indexes: built from the tables (re-parsing sample_data.json, the slow
+    # part on trainval) or loaded from the cache. Counted as DigestCache counts the files it hashes, so that a
+    # cache which stops being used shows as a count, not only as a slower start.
+    index_builds: ClassVar[int] = 0
+    index_cache_loads: ClassVar[int] = 0
+
     def __init__(self, dataroot: str | Path, version: str, *, use_cache: bool = True) -> None:
         self.dataroot = Path(dataroot)
         self.version = version
@@ -445,17 +452,16 @@ class NuScenesReader:
                 with open(cache_file) as f:
                     index = json.load(f)
                 if index.get("format") == INDEX_FORMAT and index.get("version") == self.version:
+                    NuScenesReader.index_cache_loads += 1
                     return index
             except (OSError, json.JSONDecodeError):
                 log.warning("%s: unreadable index cache, rebuilding it", cache_file)
         index = _build_index(self.dataroot, self.version)
+        NuScenesReader.index_builds += 1
         if use_cache:
             try:
                 cache_file.parent.mkdir(parents=True, exist_ok=True)
-                tmp = cache_file.with_suffix(f".tmp{os.getpid()}")
-                with open(tmp, "w") as f:
-                    json.dump(index, f)
-                os.replace(tmp, cache_file)
+                atomic_write_text(cache_file, json.dumps(index), tmp=cache_file.with_suffix(f".tmp{os.getpid()}"))
             except OSError as e:
                 log.warning("%s: cannot write the index cache (%s); continuing without it", cache_file, e)
         return index
@@ -548,4 +554,15 @@ class NuScenesReader:
             ego_to_global=self._pose(e, "ep", "ego_pose.json"),
             panoptic_path=root / e["panoptic"] if e["panoptic"] else None,
             lidarseg_path=root / e["lidarseg"] if e["lidarseg"] else None,
+        )
+
+
+def check_scene_names(reader: NuScenesReader, scenes: Sequence[str]) -> None:
+    """ConfigError naming every scene the dataset lacks, and what it holds."""
+    unknown = [s for s in scenes if s not in set(reader.scene_names)]
+    if unknown:
+        raise ConfigError(
+            f"{reader.dataroot / reader.version}: no scene named {', '.join(map(repr, unknown))}; "
+            f"it holds {len(reader.scene_names)} scenes ({', '.join(reader.scene_names[:5])}"
+            f"{', ...' if len(reader.scene_names) > 5 else ''})"
         )

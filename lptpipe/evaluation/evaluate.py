@@ -4,7 +4,7 @@
 keyframes in order, reads the ground truth through NuScenesReader and the predictions through any
 PredictionSource, reduces every keyframe once to its segment tables (frame.py) and feeds them to
 the metric classes. Its result has the structure and keys of the devkit's <task>-result.json.
-`score` does the same and returns the fed evaluator, for what the devkit does not report
+`fed_evaluator` does the same and returns the fed evaluator, for what the devkit does not report
 (PanopticEvaluator.tq_by_class).
 """
 
@@ -135,12 +135,13 @@ def evaluate(reader: NuScenesReader, split: str, predictions: PredictionSource, 
     "tracking" as well. Metrics with nothing to average are NaN, as in the devkit; the one case
     where the devkit raises instead (TQ / PAT with no ground-truth track at all) gives NaN too.
     """
-    return score(reader, split, predictions, task=task, min_inst_points=min_inst_points, progress=progress).result()
+    evaluator = fed_evaluator(reader, split, predictions, task=task, min_inst_points=min_inst_points, progress=progress)
+    return evaluator.result()
 
 
-def score(reader: NuScenesReader, split: str, predictions: PredictionSource, *, task: str = "tracking",
-          min_inst_points: int = DEFAULT_MIN_INST_POINTS, progress: bool = False) -> PanopticEvaluator:
-    """The evaluator `evaluate` feeds, fed: its result() is evaluate's return value."""
+def fed_evaluator(reader: NuScenesReader, split: str, predictions: PredictionSource, *, task: str = "tracking",
+                  min_inst_points: int = DEFAULT_MIN_INST_POINTS, progress: bool = False) -> PanopticEvaluator:
+    """A PanopticEvaluator fed every keyframe of the split: its result() is what `evaluate` returns."""
     evaluator = PanopticEvaluator(task, min_inst_points)
     general_to_challenge = load_taxonomy().general_to_challenge.astype(np.int64)
     scenes = [(name, reader.scene(name).keyframes) for name in split_scenes(reader, split)]

@@ -19,7 +19,7 @@ Frame and image conventions (nuScenes LIDAR_TOP, which is mounted with a yaw of 
 Ranges and angles are defined in float32, the precision the points are stored in, as numpy's ufuncs
 compute them (numpy's float32 arctan2); the binning into pixels runs in float64 and the per-pixel scatter
 in numba. The results are exactly those of the sort-based RangeNet++ procedure
-(benchmarks/reference_geometry.py) on the same machine (numpy's arctan2 may differ in the last bit
+(tests/reference_geometry.py) on the same machine (numpy's arctan2 may differ in the last bit
 between CPUs). project_points and project_pixels reach the same pixels with numpy's arctan2 for only the
 points near a pixel edge (see _bin_away_from_edges).
 """
@@ -216,18 +216,9 @@ def _scatter_pixels(pixels, ranges, pixel_point, holder_range, kept):
     pixel's holder so far (flat tables: pixel_point all -1, holder_range all +inf; kept all False): points
     go in index order, so an exact tie keeps the lower index.
 
-    Why it is written this way (each measured on a 100k-point triplet):
-    - column-major tables (pixel = col * height + row): a scan comes in firing order, the beams of a
-      firing down one column, so consecutive points fall in one column's few cache lines and the table
-      is swept once per scan; row-major, a firing spreads over 32 rows' lines: 3x slower on a triplet of
-      the synthetic world (whose merged scans, seen from the keyframe's pose, jump the most);
-    - flat tables indexed by one precomputed pixel index: a third faster than by (row, col);
-    - the holder's range kept per pixel: twice as fast as looking it up through pixel_point;
-    - kept follows the holders as they change, which spares a pass over the whole image afterwards (that
-      pass, right after the scatter had dirtied both tables, cost as much as the scatter);
-    - a branch rather than selects: most points land in a pixel of their own, so it is mostly predicted;
-    - the body written out in the loop: moved into an inlined helper it ran 4x slower (numba then keeps
-      reference counting of the arrays inside the loop)."""
+    Column-major (pixel = col * height + row) because a scan comes in firing order, a firing down one column,
+    so consecutive points share a few cache lines; the holder's range per pixel and `kept` updated here spare a
+    lookup and a later pass over the image; the body stays in the loop, where numba drops reference counting."""
     for i in range(pixels.shape[0]):
         p = pixels[i]
         if p >= 0 and ranges[i] < holder_range[p]:
@@ -299,9 +290,8 @@ def _gather_into(points, ranges, holders, row_stride, col_stride, image, pixel_p
     pixel at (r, c) holds point holders[r * row_stride + c * col_stride] (a flat table in either layout),
     also written to pixel_point (H, W) when write_pixel_point.
 
-    Into np.zeros, and only where there is something to write: the kernel hands over zeroed pages
-    without reading them, where writing all five channels of an np.empty image made the CPU read the
-    5 MB it was about to overwrite (1.5x slower)."""
+    Into np.zeros, and only where there is something to write: the kernel hands over zeroed pages unread,
+    where filling an np.empty image makes the CPU read the memory it is about to overwrite."""
     height, width = image.shape[1], image.shape[2]
     for r in range(height):
         for c in range(width):
@@ -346,13 +336,9 @@ def range_image(points: np.ndarray, pixel_point: np.ndarray, ranges: np.ndarray 
 # ------------------------------------------------------------------------------------------------
 # The fused path of project_points / project_pixels
 #
-# The step functions above allocate one array per intermediate (x, y, z, planar, pitch, azimuth, valid,
-# holder range): about 4 MB per 100k-point triplet that the allocator hands back to the kernel after each
-# call, so every call pays ~900 page faults, as much CPU time as the arithmetic. The fused path computes
-# the same pixels in numba passes, with the intermediates in per-thread scratch buffers that are reused
-# from call to call, each output and buffer at its own offset within a page. It bins most points without
-# numpy's arctan2 (see _bin_away_from_edges): where numpy has no SIMD float32 arctan2 (any CPU without
-# AVX-512) it calls libm's scalar atan2f, 3.2 ms per 100k values, and the projection needs two per point.
+# The same pixels as the step functions above, in numba passes over per-thread scratch buffers reused from call
+# to call: fresh intermediates per call cost as much in page faults as the arithmetic. Most points are binned
+# without numpy's arctan2 (_bin_away_from_edges), which is scalar libm on CPUs without AVX-512.
 
 
 _PAGE = 4096
@@ -367,11 +353,9 @@ _SLOTS = {name: slot for slot, name in enumerate(
 def _page_offset_array(n: int, dtype: type, slot: int) -> np.ndarray:
     """An (n,) array that starts 128 + 320 * slot bytes (mod 4 KiB) into a page.
 
-    Large allocations all start at the same offset in a page (glibc maps them fresh), so the i-th
-    elements of x, y, z, rho, ranges, rows, ... share their low 12 address bits, and the CPU takes
-    each load that follows a store to another of them for a possible dependency (4K aliasing): with
-    every array at the same offset the fused front ran 1.5x slower (1.55 against 1.0 ms per triplet).
-    Slots 0 to 12 lie at distinct offsets, none within 100 bytes of numpy's usual 16 (_SLOTS uses 0-12)."""
+    Large allocations all start at the same page offset (glibc maps them fresh), and arrays that share their
+    low 12 address bits make the CPU stall loads behind unrelated stores (4K aliasing). Slots 0 to 12 lie at
+    distinct offsets, none within 100 bytes of numpy's usual 16."""
     itemsize = np.dtype(dtype).itemsize
     raw = np.empty(max(n, 1) * itemsize + _PAGE, np.uint8)
     start = (128 + _STAGGER * slot - raw.ctypes.data) % _PAGE
@@ -399,8 +383,8 @@ _scratch = _Scratch()
 @njit(cache=True)
 def _split_and_range(points, x, y, z, rho, ranges):
     """x, y, z, sqrt(x^2 + y^2) and the range of every point, in float32 as _ranges_of / _angles_of.
-    Two loops: the row stride of `points` is only known at run time, so a loop that reads it cannot
-    vectorise; the maths over the contiguous columns does (its sqrt 8 at a time), 2.3x faster in all."""
+    Two loops: the one that reads `points` (row stride known only at run time) cannot vectorise, the maths
+    over the contiguous columns can."""
     for i in range(points.shape[0]):
         x[i] = points[i, 0]
         y[i] = points[i, 1]
@@ -466,9 +450,8 @@ def _bin_away_from_edges(valid, ranges, x, y, z, rho, height, width, fov_up, row
     """_bin_into's rows, cols and pixels from approximate angles, and near_edge: True for the valid points whose
     approximate row or column position (in pixels, row_scale = height / fov and col_scale = width / 2 pi per
     radian) lies within row_margin / col_margin of an integer, or is NaN; their rows, cols and pixels are
-    left to be recomputed from numpy's arctan2. All float32, 8 points at a time with AVX2: 0.3 ms for a
-    100k-point triplet, binning included, where numpy's two arctan2 calls took 2.7 ms on an AVX2-only
-    machine; float64 arithmetic took 0.2 ms more.
+    left to be recomputed from numpy's arctan2. All float32, so that it vectorises where numpy's arctan2 falls
+    back to scalar libm calls.
 
     Why the others get exactly _bin_into's pixels: numpy's float32 angle and the approximate one are both
     within 1e-6 radians of the true atan2 of the same float32 z and rho (or x and y); the float32 position

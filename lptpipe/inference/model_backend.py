@@ -25,12 +25,12 @@ import lptpipe
 from lptpipe.device import parse_torch_device, usable_device
 from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
-from lptpipe.panoptic_image import PanopticImage
 from lptpipe.model.checkpoint import load_checkpoint, read_checkpoint_config, read_checkpoint_metadata
 from lptpipe.model.efficientlpt import EfficientLPT, PanopticPrediction
-from lptpipe.model.flip_test import mirror_range_image
+from lptpipe.model.flip_inference import flip_range_image
+from lptpipe.model.mask_redraw import input_ranges
 from lptpipe.model.preprocess import panoptic_to_native, prepare_image
-from lptpipe.model.range_gate import input_ranges
+from lptpipe.panoptic_image import PanopticImage
 
 # The PanopticFusion constants a run may replace: they hold no weights, so no retraining is needed.
 FUSION_SETTINGS = ("score_thresh", "overlap_thresh", "mask_thresh", "min_stuff_area")
@@ -136,7 +136,7 @@ class ModelBackend:
         self.model = model.to(self.device).eval()
         self.checkpoint = Path(checkpoint)
         self.autocast = bool(autocast)
-        self.flip_test = bool(flip_test)  # also run the mirrored scans (lptpipe.model.flip_test)
+        self.flip_test = bool(flip_test)  # also run the flipped scans (lptpipe.model.flip_inference)
 
     @classmethod
     def from_checkpoint(
@@ -149,10 +149,9 @@ class ModelBackend:
         range_gate: Mapping[str, float] | None = None,
         flip_test: bool = False,
     ) -> ModelBackend:
-        """fusion: panoptic fusion constants that replace the checkpoint's for this run (stages/infer.py
-        fusion_overrides reads them from the stage parameters); range_gate: PanopticFusion's range_gate and
-        range_gate_fill_width (metres; range_gate 0, the default: the network's own masks); flip_test: merge
-        the predictions of the mirrored scans too (lptpipe.model.flip_test)."""
+        """fusion: panoptic fusion constants that replace the checkpoint's for this run (InferParams.fusion_overrides);
+        range_gate: PanopticFusion's range_gate and range_gate_fill_width (metres; range_gate 0, the default: the
+        network's own masks); flip_test: also label the flipped scans (lptpipe.model.flip_inference)."""
         checkpoint = resolve_checkpoint(path)
         target = check_device(device, autocast)  # before loading, so a bad setting fails fast
         model = load_checkpoint(checkpoint, device=target)
@@ -179,14 +178,14 @@ class ModelBackend:
         images = torch.stack(
             [prepare_image(item.image, model.normalisation, model.input_size) for item in batch]
         ).to(self.device)
-        ranges = mirrored = None
+        ranges = flipped = None
         if model.fusion.range_gate > 0:
             ranges = torch.stack([input_ranges(item.image, model.input_size) for item in batch]).to(self.device)
         if self.flip_test:
-            mirrored = torch.stack(
-                [prepare_image(mirror_range_image(item.image), model.normalisation, model.input_size) for item in batch]
+            flipped = torch.stack(
+                [prepare_image(flip_range_image(item.image), model.normalisation, model.input_size) for item in batch]
             ).to(self.device)
         precision = torch.autocast("cuda", dtype=torch.bfloat16) if self.autocast else contextlib.nullcontext()
         with torch.no_grad(), precision:
-            predictions = model(images, ranges=ranges, mirrored=mirrored)
+            predictions = model(images, ranges=ranges, flipped=flipped)
         return [prediction_to_native(p, item.image) for p, item in zip(predictions, batch, strict=True)]

@@ -13,11 +13,9 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 
-from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
 from lptpipe.panoptic_image import PanopticImage
 from lptpipe.taxonomy import LABEL_DIVISOR, load_taxonomy
@@ -76,30 +74,20 @@ def oracle_at_input_size(panoptic: PanopticImage, pixel_point: np.ndarray, input
     )
 
 
-def check_input_size(value: Any, name: str = "infer.oracle_input_size") -> tuple[int, int] | None:
-    """[] (None: the native size) or [height, width] of positive ints; a ConfigError naming `name` otherwise."""
-    if isinstance(value, list | tuple) and len(value) == 0:
-        return None
-    if (
-        not isinstance(value, list | tuple)
-        or len(value) != 2
-        or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value)
-    ):
-        raise ConfigError(f"{name} must be [] (the native size) or [height, width] of positive ints, got {value!r}")
-    return int(value[0]), int(value[1])
-
-
 class OracleBackend:
     """InferenceBackend that rasterises the ground truth, with seeded per-triplet renumbering.
 
-    input_size: None for the native image; (h, w) for the ceiling of a network of that input size.
+    input_size: None for the native image; (h, w) for the ceiling of a network of that input size
+    (InferParams.oracle_input_size).
     """
 
     name = "oracle"
 
     def __init__(self, seed: int = 0, input_size: Sequence[int] | None = None) -> None:
         self.seed = int(seed)
-        self.input_size = None if input_size is None else check_input_size(list(input_size), "input_size")
+        if input_size is not None and (len(input_size) != 2 or min(input_size) < 1):
+            raise ValueError(f"input_size must be (height, width) of positive ints, got {input_size!r}")
+        self.input_size = None if input_size is None else (int(input_size[0]), int(input_size[1]))
 
     def needs_ground_truth(self) -> bool:
         return True

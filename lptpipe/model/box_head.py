@@ -16,9 +16,9 @@ class Shared2FCBoxHead(nn.Module):
     N(0, 0.001), zero biases.
 
     Args:
-        in_channels: RoI feature channels (the FPN width, 256).
-        roi_size: pooled RoI side (7).
-        fc_channels: width of both FCs (1024).
+        in_channels: RoI feature channels (the FPN width).
+        roi_size: pooled RoI side.
+        fc_channels: width of both FCs.
         num_classes: thing classes (10 for Panoptic nuScenes).
     """
 

@@ -21,6 +21,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
+from lptpipe.atomic import atomic_write
 from lptpipe.errors import ConfigError
 from lptpipe.manifests import dotted_items
 from lptpipe.model.config import ModelConfig
@@ -55,14 +56,13 @@ def save_checkpoint(path: str | Path, model: EfficientLPT, *, metadata: Mapping[
     }
     tensors = {name: t.detach().to("cpu").contiguous() for name, t in model.state_dict().items()}
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+
+    def write(temporary: Path) -> None:
         save_file(tensors, str(temporary), metadata=header)
         # safetensors creates the file 0600; give it the permissions any other file written here would get.
         os.chmod(temporary, 0o666 & ~_umask())
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
+
+    atomic_write(path, write, tmp=path.with_name(f".{path.name}.{os.getpid()}.tmp"))
 
 
 def _umask() -> int:

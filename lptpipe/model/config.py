@@ -2,7 +2,7 @@
 
 manifests/models/<name>.toml holds the named configurations (the paper's "efficientlpt-b5" and the CPU-sized
 "efficientlpt-lite"); a checkpoint stores the config it was trained with as JSON (ModelConfig.to_dict). The
-defaults of the section classes are the paper's constants (docs/architecture.md sections 3-8), so code can
+defaults of the section classes are the paper's constants (docs/method.md), so code can
 build a variant by replacing a few fields; a TOML file or a checkpoint must spell out every field, and unknown
 or missing fields are errors, so nothing is filled in silently.
 """

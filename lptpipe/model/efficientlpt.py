@@ -19,8 +19,8 @@ from torch import nn
 from lptpipe.model.anchor_utils import AnchorGenerator
 from lptpipe.model.box_coder import BoxCoder
 from lptpipe.model.config import ModelConfig
-from lptpipe.model.dense import DenseOutput, EfficientLPTDense, efficientlpt_dense
-from lptpipe.model.flip_test import merge_mirrored
+from lptpipe.model.dense import EfficientLPTDense, efficientlpt_dense
+from lptpipe.model.flip_inference import merge_flipped
 from lptpipe.model.fusion import PanopticFusion, PanopticFusionResult
 from lptpipe.model.htc import HybridTaskCascade, build_htc
 from lptpipe.model.matcher import MaxIoUMatcher
@@ -106,63 +106,58 @@ class EfficientLPT(nn.Module):
         images: torch.Tensor,
         targets: Sequence[TrainingTarget] | None = None,
         ranges: torch.Tensor | None = None,
-        mirrored: torch.Tensor | None = None,
+        flipped: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor] | list[PanopticPrediction]:
         """Training: the losses for targets. Evaluation: one prediction per image; ranges (B, h, w), the images'
-        ranges at the input size (range_gate.input_ranges), are needed where the fusion gates masks by range;
-        mirrored, the images of the mirrored scans, adds the mirror test (detect_mirrored)."""
+        ranges at the input size (mask_redraw.input_ranges), are needed where the fusion gates masks by range;
+        flipped, the images of the flipped scans, adds the flip test (detect_flipped)."""
         if self.training:
             self._check_images(images)
             return self._losses(self.dense(images), tuple(images.shape[-2:]), targets)
-        if mirrored is None:
+        if flipped is None:
             semantic_logits, detections = self.detect(images)
         else:
-            semantic_logits, detections = self.detect_mirrored(images, mirrored)
+            semantic_logits, detections = self.detect_flipped(images, flipped)
         if ranges is not None and ranges.shape[0] != images.shape[0]:
             raise ValueError(f"{ranges.shape[0]} range images for a batch of {images.shape[0]} images")
         per_image = [None] * len(detections) if ranges is None else list(ranges)
         return [
-            self._fuse(logits, detection, image_ranges)
+            self.panoptic_prediction(logits, detection, image_ranges)
             for logits, detection, image_ranges in zip(semantic_logits, detections, per_image, strict=True)
         ]
 
-    def propose(self, images: torch.Tensor) -> tuple[DenseOutput, list[torch.Tensor]]:
-        """In evaluation mode: the dense output and the RPN's test proposals, one (N_i, 4) tensor per image, best
-        first. detect() runs the cascade on them; diagnosis reads them (benchmarks/thing_recall.py)."""
-        self._check_images(images)
-        dense = self.dense(images)
-        proposals, _ = self.rpn(dense.pyramid, tuple(images.shape[-2:]))
-        return dense, proposals
-
     def detect(self, images: torch.Tensor) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
         """What the fusion takes, in evaluation mode: semantic logits (B, T + S, h, w) and per image the
-        cascade's detections (boxes, scores, labels, mask_logits). forward() fuses them; diagnosis reads them."""
-        dense, proposals = self.propose(images)
+        cascade's detections (boxes, scores, labels, mask_logits) from the RPN's test proposals. forward() fuses
+        them; diagnosis reads them."""
+        self._check_images(images)
+        dense = self.dense(images)
         image_size = tuple(images.shape[-2:])
+        proposals, _ = self.rpn(dense.pyramid, image_size)
         return dense.semantic_logits, self.roi_heads(dense.pyramid, proposals, dense.semantic_feature, image_size)
 
-    def detect_mirrored(
-        self, images: torch.Tensor, mirrored: torch.Tensor
+    def detect_flipped(
+        self, images: torch.Tensor, flipped: torch.Tensor
     ) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
-        """detect() of the images and of their mirrored scans (flip_test.mirror_range_image, prepared as the
-        images are), run as one batch and merged into the images' coordinates (lptpipe.model.flip_test)."""
-        if mirrored.shape != images.shape:
-            raise ValueError(f"mirrored images {tuple(mirrored.shape)} for images {tuple(images.shape)}")
-        logits, detections = self.detect(torch.cat((images, mirrored)))
+        """detect() of the images and of their flipped scans (flip_inference.flip_range_image, prepared as the
+        images are), run as one batch and merged into the images' coordinates (lptpipe.model.flip_inference)."""
+        if flipped.shape != images.shape:
+            raise ValueError(f"flipped images {tuple(flipped.shape)} for images {tuple(images.shape)}")
+        logits, detections = self.detect(torch.cat((images, flipped)))
         batch = images.shape[0]
-        return self.merge_mirror_views(logits[:batch], detections[:batch], logits[batch:], detections[batch:])
+        return self.merge_flipped_views(logits[:batch], detections[:batch], logits[batch:], detections[batch:])
 
-    def merge_mirror_views(
+    def merge_flipped_views(
         self,
         semantic_logits: torch.Tensor,
         detections: list[dict[str, torch.Tensor]],
-        mirrored_logits: torch.Tensor,
-        mirrored_detections: list[dict[str, torch.Tensor]],
+        flipped_logits: torch.Tensor,
+        flipped_detections: list[dict[str, torch.Tensor]],
     ) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
-        """detect() outputs of images and of their mirrored scans merged into the images' coordinates, with the
-        cascade's own NMS threshold and detection limit (flip_test.merge_mirrored)."""
-        return merge_mirrored(
-            semantic_logits, detections, mirrored_logits, mirrored_detections,
+        """detect() outputs of images and of their flipped scans merged into the images' coordinates, with the
+        cascade's own NMS threshold and detection limit (flip_inference.merge_flipped)."""
+        return merge_flipped(
+            semantic_logits, detections, flipped_logits, flipped_detections,
             self.roi_heads.nms_thresh, self.roi_heads.detections_per_image,
         )
 
@@ -189,7 +184,7 @@ class EfficientLPT(nn.Module):
         losses.update(self.roi_heads(dense.pyramid, proposals, dense.semantic_feature, image_size, instances))
         return losses
 
-    def fuse(
+    def fusion_result(
         self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor], ranges: torch.Tensor | None = None
     ) -> PanopticFusionResult:
         """The panoptic fusion of one image's semantic logits (T + S, h, w) and detections (from detect());
@@ -203,10 +198,11 @@ class EfficientLPT(nn.Module):
             ranges,
         )
 
-    def _fuse(
+    def panoptic_prediction(
         self, semantic_logits: torch.Tensor, detection: dict[str, torch.Tensor], ranges: torch.Tensor | None = None
     ) -> PanopticPrediction:
-        fused = self.fuse(semantic_logits, detection, ranges)
+        """fusion_result() as the PanopticPrediction forward() returns."""
+        fused = self.fusion_result(semantic_logits, detection, ranges)
         return PanopticPrediction(
             semantic=fused.semantic,
             instance=fused.instance,

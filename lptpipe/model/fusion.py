@@ -1,13 +1,13 @@
-"""Parameter-free panoptic fusion of EfficientPS / EfficientLPS (docs/architecture.md section 8).
+"""Parameter-free panoptic fusion of EfficientPS / EfficientLPS (docs/method.md, "Panoptic fusion").
 
 Semantic channel c is challenge class c + 1: things are channels 0 .. T-1 (challenge 1..10), stuff channels
-T .. T+S-1 (challenge 11..16). Detections carry thing labels 0 .. T-1 and 28 x 28 mask logits (for the HTC, the
-logit of the mean of the three stages' sigmoids, docs/DESIGN.md).
+T .. T+S-1 (challenge 11..16). Detections carry thing labels 0 .. T-1 and M x M mask logits (for the HTC, the
+logit of the mean of its stages' sigmoids, docs/method.md, "Instance head").
 
 1. Detections with score >= score_thresh are visited by descending score (ties: detection order).
 2. Each mask-logit map is pasted into its box: the pixels whose centres lie in [x1, x2) x [y1, y2) sample it
    bilinearly (grid_sample, align_corners=False, border values at the edge cells); the pasted logit is 0
-   outside the box. With range_gate > 0 (not EfficientLPT's; lptpipe.model.range_gate) the pasted logits are
+   outside the box. With range_gate > 0 (not EfficientLPT's; lptpipe.model.mask_redraw) the pasted logits are
    then redrawn from the range image inside the box, and steps 3-5 use the redrawn ones.
 3. Overlap filter: m = sigmoid(pasted) > mask_thresh inside the box. If |m & occupied| / |m| > overlap_thresh
    the detection is dropped, otherwise occupied |= m. The occupied map serves only this test. An empty m gives
@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lptpipe.model.range_gate import gate_mask_logits
+from lptpipe.model.mask_redraw import redraw_mask_logits
 
 ML_A_SCALE = 4.0
 
@@ -46,7 +46,7 @@ class PanopticFusionResult:
 
     semantic: (H, W) int64 challenge class, 0 = void. instance: (H, W) int64, 1..K on thing pixels, 0 on stuff
     and void. Instance k (1-based) has challenge class instance_classes[k - 1] and score instance_scores[k - 1];
-    instance_ids is 1..K. What became of each detection, for diagnosis (benchmarks/thing_recall.py):
+    instance_ids is 1..K. What became of each detection, for diagnosis (experiments/thing_recall.py):
     instance_detections (K,) is the index of the detection instance k came from, overlap_dropped (D,) marks
     the detections the overlap filter (step 3) removed.
     """
@@ -101,14 +101,14 @@ def paste_mask(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """A detection's (M, M) mask logits pasted over pixel_range (paste_mask_logits, in float32) and the mask
     they draw there, sigmoid > mask_thresh: both (rows, cols). With range_gate > 0 the pasted logits are first
-    redrawn from ranges, the whole image's (H, W) (lptpipe.model.range_gate.gate_mask_logits)."""
+    redrawn from ranges, the whole image's (H, W) (lptpipe.model.mask_redraw.redraw_mask_logits)."""
     pasted = paste_mask_logits(logits.float(), box, pixel_range)
     mask = torch.sigmoid(pasted) > mask_thresh
     if range_gate > 0:
         row0, row1, col0, col1 = pixel_range
         box_ranges = ranges[row0:row1, col0:col1].to(pasted.device).float()
-        pasted = gate_mask_logits(pasted, mask, box_ranges, float(box[2] - box[0]), int(ranges.shape[1]),
-                                  range_gate, fill_width)
+        pasted = redraw_mask_logits(pasted, mask, box_ranges, float(box[2] - box[0]), int(ranges.shape[1]),
+                                    range_gate, fill_width)
         mask = torch.sigmoid(pasted) > mask_thresh
     return pasted, mask
 
@@ -125,9 +125,9 @@ class PanopticFusion(nn.Module):
         score_thresh, overlap_thresh, mask_thresh: EfficientLPS's 0.0, 0.1, 0.5.
         min_stuff_area, reference_size: 4096 px at (256, 4096), scaled by H * W / (256 * 4096).
         confine_to_box: keep each instance's FL inside its box (False: the released behaviour).
-        range_gate: the range gate's least depth tolerance in metres (lptpipe.model.range_gate); 0 leaves the
+        range_gate: the range gate's least depth tolerance in metres (lptpipe.model.mask_redraw); 0 leaves the
             masks as the network draws them (the method's fusion). forward then needs ranges (h, w), NaN
-            where no point (range_gate.input_ranges).
+            where no point (mask_redraw.input_ranges).
         range_gate_fill_width: objects narrower than this (metres) get masks drawn from the range alone.
     """
 
@@ -184,7 +184,7 @@ class PanopticFusion(nn.Module):
             raise ValueError(f"detection labels must be thing indices 0..{self.num_thing_classes - 1}")
         if self.range_gate > 0:
             if ranges is None:
-                raise ValueError("range_gate > 0 needs the ranges of the image (range_gate.input_ranges)")
+                raise ValueError("range_gate > 0 needs the ranges of the image (mask_redraw.input_ranges)")
             if tuple(ranges.shape) != tuple(semantic_logits.shape[1:]):
                 raise ValueError(f"ranges must be {tuple(semantic_logits.shape[1:])} like the logits, got "
                                  f"{tuple(ranges.shape)}")

@@ -1,20 +1,20 @@
 """Hybrid Task Cascade instance head (interleaved, with mask information flow) fed by the semantic head.
 
-Training, per stage t (docs/architecture.md section 7, mmdet's HTC with interleaved=True, mask_info_flow=True):
+Training, per stage t (docs/method.md, "Instance head"; mmdet's HTC with interleaved=True, mask_info_flow=True):
 1. Ground-truth boxes are added to the proposals; the candidates are assigned with stage t's IoU threshold and
-   512 per image are sampled, at most 25 % positive.
+   sampled (rois_per_image per image, at most positive_fraction of them positive).
 2. Box head t scores and regresses them: cross-entropy over all sampled RoIs, SmoothL1 (beta 1) on the
    positives' deltas (normalised by the number of sampled RoIs, as mmdet does).
 3. Without gradient, the sampled RoIs are regressed by stage t (clipped to the image); those that were
    ground-truth boxes are dropped. These refined boxes are re-assigned and re-sampled with stage t's rules.
 4. Mask head t (after heads 1..t-1 on the same RoI features, for the information flow) is trained on the
    positive refined RoIs: per-pixel BCE on the ground-truth class channel against the ground-truth mask cropped
-   by the RoI and resized to 28 x 28 with RoIAlign (binarised at 0.5).
-5. The refined boxes are stage t+1's proposals. Stage losses are weighted 1, 0.5, 0.25.
-Inference: proposals -> stage 1 -> regress -> stage 2 -> regress -> stage 3; the class logits of the 3 stages
-are averaged, then softmaxed; the boxes are stage 3's regression of its input RoIs; multiclass NMS; masks on the
-final boxes from heads 1 -> 2 -> 3 chained with information flow, the 3 sigmoid maps averaged, and the mask
-logit reported as logit(mean sigmoid) (docs/DESIGN.md).
+   by the RoI and resized to the mask head's output size with RoIAlign (binarised at 0.5).
+5. The refined boxes are stage t+1's proposals. Stage losses are weighted by stage_loss_weights.
+Inference: proposals -> stage 1 -> regress -> stage 2 -> ... -> last stage; the class logits of all stages are
+averaged, then softmaxed; the boxes are the last stage's regression of its input RoIs; multiclass NMS; masks on
+the final boxes from heads 1 -> 2 -> ... chained with information flow, their sigmoid maps averaged, and the mask
+logit reported as logit(mean sigmoid) (docs/method.md, "Instance head").
 Semantic feedback (SemanticFeedback) is added to the box and mask RoI features of every stage, in training and
 inference.
 """
@@ -38,7 +38,7 @@ from lptpipe.model.roi_align import MultiLevelRoIAlign, as_feature_list, roi_ali
 from lptpipe.model.sampler import RandomSampler, add_gt_to_proposals
 from lptpipe.model.semantic_feedback import SemanticFeedback
 
-# Keeps logit(mean sigmoid) finite when the three heads saturate: |logit| <= about 13.8.
+# Keeps logit(mean sigmoid) finite when the mask heads saturate: |logit| <= about 13.8.
 MASK_PROBABILITY_EPS = 1e-6
 PAPER_STAGE_STDS = ((0.1, 0.1, 0.2, 0.2), (0.05, 0.05, 0.1, 0.1), (0.033, 0.033, 0.067, 0.067))
 
@@ -93,29 +93,29 @@ class HybridTaskCascade(nn.Module):
     """The cascade of box and mask heads (module docstring for the algorithm).
 
     forward(features, proposals, semantic_feature, image_size, targets=None)
-        features: FPN levels at box_roi_align.strides (4, 8, 16, 32), finest first, as a list or an ordered
-            mapping, each (B, C, H_l, W_l).
+        features: FPN levels at box_roi_align.strides, finest first, as a list or an ordered mapping, each
+            (B, C, H_l, W_l).
         proposals: one (N_i, 4) tensor per image [x1, y1, x2, y2] in input pixels (the RPN's output); detached.
-        semantic_feature: (B, 512, H / 4, W / 4), the semantic head's stride-4 concat; may be None only when the
+        semantic_feature: (B, C_s, H / 4, W / 4), the semantic head's stride-4 concat; may be None only when the
             cascade has no semantic_feedback.
         image_size: (H, W) of the network input.
         targets: training only, per image {'boxes' (K, 4) float, 'labels' (K,) int64 thing index 0..9,
             'masks' (K, H, W) bool / uint8}.
-    Returns in training a dict of losses 'loss_s{t}_cls', 'loss_s{t}_box', 'loss_s{t}_mask' for t = 1..3,
-    already multiplied by the stage weights; a batch without any ground-truth instance gives zeros connected
+    Returns in training a dict of losses 'loss_s{t}_cls', 'loss_s{t}_box', 'loss_s{t}_mask' for each stage t
+    (1-based), already multiplied by the stage weights; a batch without any ground-truth instance gives zeros connected
     to every parameter and to the inputs (backward works, all gradients zero). In eval, a list of per-image
-    dicts: 'boxes' (D, 4), 'scores' (D,), 'labels' (D,) int64 thing index, 'mask_logits' (D, 28, 28) float
-    (logit of the mean of the three heads' sigmoids for the detection's class), best score first.
+    dicts: 'boxes' (D, 4), 'scores' (D,), 'labels' (D,) int64 thing index, 'mask_logits' (D, M, M) float
+    (logit of the mean of the mask heads' sigmoids for the detection's class), best score first.
 
     Args:
-        box_roi_align, mask_roi_align: RoI poolers over the FPN levels (7 x 7 and 14 x 14).
+        box_roi_align, mask_roi_align: RoI poolers over the FPN levels.
         box_heads, mask_heads: one per stage; mask head 1 without and later ones with conv_res.
         box_coders, matchers: one per stage (stds and IoU thresholds per stage).
-        sampler: RoI sampler of every stage (512, 0.25).
+        sampler: RoI sampler of every stage.
         semantic_feedback: the semantic branch, or None for a cascade without it.
         stage_loss_weights: per-stage weights of the box and mask losses.
-        score_thresh: test score a detection must exceed (0.0 as EfficientLPS).
-        nms_thresh, detections_per_image: multiclass NMS IoU and the kept maximum (0.5, 100).
+        score_thresh: test score a detection must exceed.
+        nms_thresh, detections_per_image: multiclass NMS IoU and the kept maximum.
         generator: RNG of the samplers (the global RNG when None).
     """
 

@@ -20,10 +20,10 @@ class HTCMaskHead(nn.Module):
     Initialisation: Kaiming-normal (fan_out, ReLU) weights and zero biases, as mmdet's ConvModule / FCN head.
 
     Args:
-        in_channels: RoI feature channels (256).
-        conv_channels: width of the convs (256).
-        num_classes: thing classes (10).
-        num_convs: 3x3 convs (4).
+        in_channels: RoI feature channels.
+        conv_channels: width of the convs.
+        num_classes: thing classes.
+        num_convs: 3x3 convs.
         with_conv_res: take the previous head's feature (False for stage 1).
     """
 

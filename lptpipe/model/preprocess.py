@@ -17,8 +17,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from lptpipe.panoptic_image import PanopticImage, compact_instances
 from lptpipe.model.normalisation import NUM_CHANNELS, Normalisation
+from lptpipe.panoptic_image import PanopticImage, compact_instances
 
 
 def _size(size: Sequence[int], what: str) -> tuple[int, int]:

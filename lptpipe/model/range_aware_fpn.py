@@ -1,7 +1,7 @@
 """Range-aware FPN: the 2-way FPN whose every level is gated with the Range Encoder Network features.
 
 The released EfficientLPS code defines the fusion convs but comments the fusion out; lptpipe uses the reading in
-docs/DESIGN.md, per level: F_r = conv_unit_1x1(concat(P, R)), w = sigmoid(conv_1x1(F_r)),
+docs/method.md ("Range-aware FPN"), per level: F_r = conv_unit_1x1(concat(P, R)), w = sigmoid(conv_1x1(F_r)),
 out = w * F_r + (1 - w) * P.
 """
 
@@ -15,7 +15,7 @@ from torch import nn
 from lptpipe.model.fpn import ConvUnit, TwoWayFPN, xavier_init_convs
 
 
-class RangeGate(nn.Module):
+class RangeAwareGate(nn.Module):
     """One level of the fusion: (P, R) -> w * F_r + (1 - w) * P, P and R at the same size."""
 
     def __init__(self, channels: int, range_channels: int) -> None:
@@ -37,7 +37,7 @@ class RangeGate(nn.Module):
 
 
 class RangeAwareFPN(nn.Module):
-    """TwoWayFPN followed by a RangeGate per level.
+    """TwoWayFPN followed by a RangeAwareGate per level.
 
     in_channels: backbone channels per level (finest first); range_channels: REN channels per level.
     forward(features, range_features) -> tuple of out_channels tensors, one per level.
@@ -51,7 +51,7 @@ class RangeAwareFPN(nn.Module):
         self.range_channels = tuple(range_channels)
         self.out_channels = out_channels
         self.fpn = TwoWayFPN(in_channels, out_channels)
-        self.gates = nn.ModuleList(RangeGate(out_channels, c) for c in range_channels)
+        self.gates = nn.ModuleList(RangeAwareGate(out_channels, c) for c in range_channels)
 
     def forward(
         self, features: Sequence[torch.Tensor], range_features: Sequence[torch.Tensor]

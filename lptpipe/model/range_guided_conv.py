@@ -5,7 +5,7 @@ Tap (dy, dx) in {-1, 0, 1}^2 of pixel (row, col) reads the input at (row + dy * 
 with bilinear interpolation and zeros outside the image. d_x and d_y are the two channels of an offset map,
 min-max normalised to [0, max_dilation]: over the whole batch in training, as the released code does, and over
 each image in evaluation mode, where the released code tests one image at a time; so a prediction does not
-depend on what else shares its batch (infer.batch_size, the mirror test's second view). The released code does
+depend on what else shares its batch (infer.batch_size, the flip test's second view). The released code does
 the sampling with flattened-index arithmetic whose row indexing is skewed; this is the intended behaviour,
 built on grid_sample.
 """

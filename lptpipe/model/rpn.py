@@ -1,6 +1,6 @@
 """Region proposal network: a head shared by all FPN levels, proposal decoding, training targets and losses.
 
-Paper settings (docs/architecture.md section 7): anchors scale 8, ratios 0.5 / 1 / 2 at strides 4 / 8 / 16 / 32;
+Paper settings (docs/method.md, "RPN"): anchors scale 8, ratios 0.5 / 1 / 2 at strides 4 / 8 / 16 / 32;
 a 3x3 conv + ReLU, then 1x1 objectness (sigmoid) and 1x1 box deltas; assignment pos IoU >= 0.7, neg < 0.3,
 low-quality matches from 0.3; 256 anchors per image, half positive; BCE and SmoothL1 (beta 1/9); proposals: the
 top 2000 (test 1000) anchors per level, decoded, clipped, boxes of size <= min_size dropped, NMS 0.7 within each

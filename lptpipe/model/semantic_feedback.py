@@ -1,8 +1,8 @@
-"""Semantic feedback into the cascade (docs/DESIGN.md), in place of HTC's own fused semantic head.
+"""Semantic feedback into the cascade (docs/method.md, "Semantic feedback"), in place of HTC's own fused semantic head.
 
-A 1x1 conv projects the semantic head's stride-4 concat feature (512 channels) to the RoI feature width. Each
-RoI is RoI-aligned from the projection at 14 x 14 (scale 1 / 4); that is added to the mask RoI features of every
-stage, and its adaptive 7 x 7 average pool to the box RoI features of every stage (as HTC does with its
+A 1x1 conv projects the semantic head's stride-4 concat feature to the RoI feature width. Each RoI is
+RoI-aligned from the projection at the mask RoI size; that is added to the mask RoI features of every stage, and
+its adaptive average pool to the box RoI size to the box RoI features of every stage (as HTC does with its
 semantic embedding).
 """
 
@@ -19,10 +19,10 @@ class SemanticFeedback(nn.Module):
     """project(semantic_feature) once per batch, then mask_features / box_features per set of RoIs.
 
     Args:
-        in_channels: channels of the semantic feature (512).
-        out_channels: RoI feature width it is added to (256).
-        stride: input-pixel stride of the semantic feature (4).
-        mask_roi_size, box_roi_size: pooled sizes of the mask and box RoI features (14, 7).
+        in_channels: channels of the semantic feature.
+        out_channels: RoI feature width it is added to.
+        stride: input-pixel stride of the semantic feature.
+        mask_roi_size, box_roi_size: pooled sizes of the mask and box RoI features.
         sampling_ratio, aligned: RoIAlign settings (HTC: 0 = adaptive, aligned).
     """
 

@@ -2,18 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from lptpipe.errors import LptpipeError
+from lptpipe.errors import LptpipeError, PathError
 
 
-class WorkFileError(LptpipeError):
+class WorkFileError(PathError):
     """A file under the work dir (manifest, run.json, stage output) is missing or not as lptpipe wrote it."""
-
-    def __init__(self, path: str | Path, problem: str) -> None:
-        self.path = Path(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
 
 
 class SchemaMismatchError(WorkFileError):

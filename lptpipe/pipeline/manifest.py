@@ -13,11 +13,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from lptpipe.pipeline.atomic import atomic_write_text
+from lptpipe.atomic import atomic_write_text
 from lptpipe.pipeline.errors import WorkFileError
 
 MANIFEST_NAME = "manifest.json"
@@ -28,10 +27,6 @@ STATUS_RUNNING = "running"
 STATUS_DONE = "done"
 STATUS_FAILED = "failed"
 STATUSES = (STATUS_RUNNING, STATUS_DONE, STATUS_FAILED)
-
-
-def utc_now() -> str:
-    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 @dataclass

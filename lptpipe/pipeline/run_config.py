@@ -1,23 +1,29 @@
 """<work>/run.json: the configuration a run was started with, so `resume --work W` needs nothing else.
 
-Its content is whatever the caller records (data root, version, backend, checkpoint, overrides,
-scene list, ...), as JSON values; paths are stored as strings.
+save_run_config / load_run_config read and write the file; RunSettings is what `lptpipe run` records in it
+(dataset, scenes, overrides, checkpoint), read back by resume, status, submit and eval.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from lptpipe import __version__
+from lptpipe.atomic import atomic_write_text
+from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.errors import ConfigError
+from lptpipe.overrides import apply_overrides
 from lptpipe.paths import check_folder_target
-from lptpipe.pipeline.atomic import atomic_write_text
 from lptpipe.pipeline.errors import WorkFileError
-from lptpipe.pipeline.manifest import utc_now
+from lptpipe.pipeline.params import StageParams, load_stage_defaults
+from lptpipe.pipeline.plan import check_stage_params
+from lptpipe.pipeline.stage import Stage
+from lptpipe.timestamps import utc_now
 
 RUN_CONFIG_NAME = "run.json"
 RUN_CONFIG_FORMAT = 1
@@ -63,3 +69,125 @@ def load_run_config(work_dir: str | Path) -> dict[str, Any]:
     ):
         raise WorkFileError(path, f"not an lptpipe run configuration of format {RUN_CONFIG_FORMAT}")
     return data["config"]
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What a run was asked: recorded in run.json, read back by resume, status, submit and eval."""
+
+    dataroot: str
+    version: str
+    scenes: tuple[str, ...]
+    overrides: tuple[str, ...] = ()
+    checkpoint: str | None = None
+    jobs: int = 1
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "dataroot": self.dataroot,
+            "version": self.version,
+            "scenes": list(self.scenes),
+            "overrides": list(self.overrides),
+            "checkpoint": self.checkpoint,
+            "jobs": self.jobs,
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], path: Path) -> RunSettings:
+        try:
+            settings = cls(
+                dataroot=str(data["dataroot"]),
+                version=str(data["version"]),
+                scenes=tuple(data["scenes"]),
+                overrides=tuple(data.get("overrides", ())),
+                checkpoint=data.get("checkpoint"),
+                jobs=int(data.get("jobs", 1)),
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            raise WorkFileError(path, f"run settings are incomplete or malformed ({e})") from None
+        # A hand edit must not turn "scene-0061" into ten one-letter scenes.
+        for name, value in (("scenes", data["scenes"]), ("overrides", data.get("overrides", []))):
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise WorkFileError(path, f"run settings: {name!r} must be a list of strings, got {value!r}")
+        if settings.checkpoint is not None and not isinstance(settings.checkpoint, str):
+            raise WorkFileError(path, f"run settings: 'checkpoint' must be a path or null, got {settings.checkpoint!r}")
+        return settings
+
+    def params(self) -> StageParams:
+        return apply_overrides(load_stage_defaults(), list(self.overrides))
+
+    def checked_params(self, stages: Sequence[Stage]) -> StageParams:
+        """params(), each section checked by its stage (ConfigError): what a new run must pass before it is
+        recorded. status and submit read params() unchecked: a work dir made with infer.device = cuda is still
+        listed and submitted on a machine without a GPU."""
+        params = self.params()
+        check_stage_params(stages, params)
+        return params
+
+
+def load_settings(work_dir: Path) -> RunSettings:
+    return RunSettings.from_json(load_run_config(work_dir), Path(work_dir) / RUN_CONFIG_NAME)
+
+
+def record_settings(work_dir: Path, settings: RunSettings, notes: list[str] | None = None) -> RunSettings:
+    """Save the settings of a new run, merged with those of earlier runs in the same work dir.
+
+    A work dir holds one dataset version and one configuration. Scenes accumulate (earlier ones first), so
+    `resume` and `status` cover every scene the work dir holds; the stage parameters and the checkpoint are
+    the new run's, for every scene (what this changes for the scenes the run does not cover goes to `notes`).
+    Another data root is taken where it holds every scene of the work dir (a moved dataset: fingerprints hash
+    contents, not paths, so only what differs reruns); another version is refused.
+    """
+    work_dir = Path(work_dir)
+    if (work_dir / RUN_CONFIG_NAME).exists():
+        old = load_settings(work_dir)
+        if old.version != settings.version:
+            raise ConfigError(
+                f"{work_dir} holds a run of {old.dataroot} ({old.version}); it cannot also hold "
+                f"{settings.dataroot} ({settings.version}): use another --work"
+            )
+        if Path(old.dataroot).resolve() != Path(settings.dataroot).resolve():
+            reader = NuScenesReader(settings.dataroot, settings.version)
+            absent = [s for s in old.scenes if s not in set(reader.scene_names)]
+            if absent:
+                raise ConfigError(
+                    f"{work_dir} holds a run of {old.dataroot} ({old.version}); {settings.dataroot} lacks "
+                    f"{len(absent)} of its scenes ({', '.join(absent[:5])}), so it is another dataset: use another "
+                    f"--work"
+                )
+            if notes is not None:
+                notes.append(f"{work_dir} now reads {settings.dataroot} instead of {old.dataroot}; stages rerun "
+                             f"only where the files' content differs")
+        others = [s for s in old.scenes if s not in set(settings.scenes)]
+        if notes is not None and others:
+            changed = settings_change(old, settings)
+            if changed:
+                shown = ", ".join(others[:5]) + (", ..." if len(others) > 5 else "")
+                notes.append(
+                    f"the settings of {work_dir} change for all its scenes ({changed}): the {len(others)} scene(s) "
+                    f"this run does not cover ({shown}) keep their labels, now stale, until `lptpipe resume --work "
+                    f"{work_dir}` reruns them with these settings (a work dir holds one configuration; use another "
+                    f"--work to keep both)"
+                )
+        scenes = tuple(dict.fromkeys([*old.scenes, *settings.scenes]))
+        settings = RunSettings(
+            settings.dataroot, settings.version, scenes, settings.overrides, settings.checkpoint, settings.jobs
+        )
+    save_run_config(work_dir, settings.to_json())
+    return settings
+
+
+def settings_change(old: RunSettings, new: RunSettings) -> str:
+    """What differs between two settings' effective stage parameters and checkpoints, in one line ('' if nothing)."""
+    before, after = old.params(), new.params()
+    changes = [
+        f"{section}.{key}: {before.get(section, {}).get(key)!r} -> {after.get(section, {}).get(key)!r}"
+        for section in sorted(set(before) | set(after))
+        for key in sorted(set(before.get(section, {})) | set(after.get(section, {})))
+        if before.get(section, {}).get(key) != after.get(section, {}).get(key)
+    ]
+    if old.checkpoint != new.checkpoint and "model" in (before["infer"]["backend"], after["infer"]["backend"]):
+        shipped = "the shipped model"
+        changes.append(f"checkpoint: {old.checkpoint or shipped} -> {new.checkpoint or shipped}")
+    return ", ".join(changes)

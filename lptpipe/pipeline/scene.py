@@ -20,8 +20,8 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+from lptpipe.atomic import commit_file
 from lptpipe.errors import ConfigError, LptpipeError
-from lptpipe.pipeline.atomic import commit_file
 from lptpipe.pipeline.errors import SceneLockedError, StageOutputError, WorkFileError, describe_error
 from lptpipe.pipeline.graph import Selection, StageGraph
 from lptpipe.pipeline.lock import SceneLock
@@ -32,13 +32,13 @@ from lptpipe.pipeline.manifest import (
     STATUS_RUNNING,
     SceneManifest,
     StageRecord,
-    utc_now,
 )
 from lptpipe.pipeline.parquet_io import footer_problem, parquet_row_count
 from lptpipe.pipeline.plan import ScenePlan, StagePlan
 from lptpipe.pipeline.progress import quiet_progress
 from lptpipe.pipeline.result import BLOCKED, FAILED, RAN, SKIPPED, SceneResult, StageOutcome
 from lptpipe.pipeline.stage import ProgressFn, Stage, StageContext, output_file_name
+from lptpipe.timestamps import utc_now
 
 TEMP_SUFFIXES = (".parquet.tmp",)
 

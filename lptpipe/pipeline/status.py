@@ -22,10 +22,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lptpipe.locks import live_lock_holder
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.fingerprint import DigestCache
 from lptpipe.pipeline.graph import StageGraph
-from lptpipe.pipeline.lock import live_lock_holder
 from lptpipe.pipeline.manifest import (
     MANIFEST_NAME,
     STATUS_DONE,

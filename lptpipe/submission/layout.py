@@ -3,7 +3,7 @@
     <results>/panoptic/<split>/<lidar_sd_token>_panoptic.npz   uint16 `data`: class * 1000 + instance
     <results>/<split>/submission.json                           {"meta": {"task": ..., "use_*": bool}}
 
-(eval/panoptic/README.md "Results format" and evaluate.py in the nuscenes-devkit; docs/nuscenes.md §3.)
+(eval/panoptic/README.md "Results format" and evaluate.py in the nuscenes-devkit; docs/formats.md, "Submission".)
 """
 
 from __future__ import annotations

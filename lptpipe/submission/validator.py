@@ -43,6 +43,21 @@ _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
 _NPY_MAGIC = b"\x93NUMPY"
 
 
+@dataclass
+class DecodeCounts:
+    """What check_panoptic_file has read in this process, as DigestCache counts what it hashes, so that the cost
+    of checking a split shows as counts: each file is read once, whole, and decoded from those bytes.
+    np_load_decodes are the files the one-array decoder left to np.load (anything but what np.savez_compressed
+    writes)."""
+
+    files_read: int = 0
+    bytes_read: int = 0
+    np_load_decodes: int = 0
+
+
+decode_counts = DecodeCounts()
+
+
 @dataclass(frozen=True)
 class Problem:
     """One thing wrong with a submission: the file it concerns and what is wrong.
@@ -235,6 +250,8 @@ def check_panoptic_file(path: Path, num_points: int | None) -> list[tuple[str, s
         raw = Path(path).read_bytes()
     except OSError as e:
         return [("unreadable file", f"cannot read ({e})")]
+    decode_counts.files_read += 1
+    decode_counts.bytes_read += len(raw)
     if raw.startswith(_NPY_MAGIC):
         return [("unreadable file", "a bare .npy array, not an .npz archive; the devkit fails (no key 'data')")]
     if not raw.startswith(_ZIP_MAGIC):
@@ -244,6 +261,7 @@ def check_panoptic_file(path: Path, num_points: int | None) -> list[tuple[str, s
     data = read_single_array_npz(raw, NPZ_KEY)
     keys = [NPZ_KEY]
     if data is None:
+        decode_counts.np_load_decodes += 1
         try:
             with np.load(io.BytesIO(raw), allow_pickle=False) as npz:
                 keys = list(npz.files)

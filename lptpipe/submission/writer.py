@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lptpipe.atomic import atomic_write_bytes
 from lptpipe.errors import LptpipeError
 from lptpipe.submission.labels import label_value_problems
 from lptpipe.submission.layout import (
@@ -61,19 +62,6 @@ def encode_npz(labels: np.ndarray) -> bytes:
     with zipfile.ZipFile(out, mode="w", compression=zipfile.ZIP_DEFLATED) as archive:
         archive.writestr(member, npy.getvalue())
     return out.getvalue()
-
-
-def write_atomically(path: Path, data: bytes) -> None:
-    """Write to a temporary name beside `path`, then rename it into place."""
-    path = Path(path)
-    tmp = temporary_path(path, os.getpid())
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def check_labels(labels: np.ndarray, where: str) -> np.ndarray:
@@ -128,7 +116,7 @@ class SubmissionWriter:
         if lidar_token in self._written:
             raise SubmissionError(f"keyframe {lidar_token} was already added to this submission")
         path = npz_path(self.results_dir, self.split, lidar_token)
-        write_atomically(path, encode_npz(check_labels(labels, str(path))))
+        atomic_write_bytes(path, encode_npz(check_labels(labels, str(path))), tmp=temporary_path(path, os.getpid()))
         self._written.add(lidar_token)
         return path
 
@@ -136,7 +124,7 @@ class SubmissionWriter:
         """Write submission.json; with remove_stale, delete .npz files this writer did not write."""
         json_path = submission_json_path(self.results_dir, self.split)
         json_path.parent.mkdir(parents=True, exist_ok=True)
-        write_atomically(json_path, self._json)
+        atomic_write_bytes(json_path, self._json, tmp=temporary_path(json_path, os.getpid()))
         stale = tuple(
             p for p in sorted(self.npz_dir.glob(f"*{NPZ_SUFFIX}"))
             if p.name[: -len(NPZ_SUFFIX)] not in self._written

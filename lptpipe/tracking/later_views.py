@@ -22,7 +22,7 @@ triplet's masks bleed onto the ground and walls behind an object more often than
 
 Scans come out in order, each num_later triplets after its own; the last ones of a scene, which fewer
 triplets hold, come out of finish() with the views they have. Memory is bounded by num_later + 1 scans'
-labellings. Not in the paper's method (measured: benchmarks/RESULTS.md).
+labellings. Not in the paper's method (measured: experiments/LOG.md, "Later-view vote").
 """
 
 from __future__ import annotations

@@ -24,8 +24,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from lptpipe.atomic import atomic_write_text, fsync_dir, fsync_file
 from lptpipe.errors import ConfigError
-from lptpipe.pipeline.atomic import atomic_write_text, fsync_dir
 
 CHECKPOINTS_DIR = "checkpoints"
 LATEST = "latest.json"
@@ -46,11 +46,6 @@ def sha256(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
-
-
-def _fsync(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
 
 
 # ------------------------------------------------------------------------------------------------
@@ -158,7 +153,7 @@ def save_training_checkpoint(
         }
         (tmp / STATE_FILE).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n", encoding="utf-8")
         for file in (MODEL_FILE, OPTIMIZER_FILE, STATE_FILE):
-            _fsync(tmp / file)
+            fsync_file(tmp / file)
         final = root / name
         if final.exists():  # left by a run killed between this rename and the commit below
             shutil.rmtree(final)

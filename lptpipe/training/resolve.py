@@ -20,7 +20,7 @@ from typing import Any
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.accumulate import check_num_scans
 from lptpipe.manifests import load_manifest
-from lptpipe.pipeline.params import apply_overrides
+from lptpipe.overrides import apply_overrides
 from lptpipe.training.config import TrainingConfig, load_training_config
 from lptpipe.training.loop import TrainingSetup, find_backbone, resolve_device
 from lptpipe.training.run_dir import RUN_FILE, check_fresh_out, check_log, check_same_run, read_run

@@ -14,11 +14,11 @@ import json
 from pathlib import Path
 from typing import Any, TextIO
 
+from lptpipe.atomic import atomic_write_text
 from lptpipe.errors import ConfigError
+from lptpipe.locks import LOCK_NAME as LOCK_FILE
+from lptpipe.locks import FolderLock
 from lptpipe.paths import check_folder_target
-from lptpipe.pipeline.atomic import atomic_write_text
-from lptpipe.pipeline.lock import LOCK_NAME as LOCK_FILE
-from lptpipe.pipeline.lock import FolderLock
 
 RUN_FILE = "run.json"
 LOG_FILE = "log.jsonl"
@@ -109,7 +109,7 @@ def check_fresh_out(run_dir: Path) -> None:
 class RunLock(FolderLock):
     """`with RunLock(run_dir):` holds the run folder's lock for the whole run, or raises ConfigError at once.
 
-    lptpipe.pipeline.lock.FolderLock on RUN/lptpipe.lock; a folder that does not exist is made for it. The lock
+    lptpipe.locks.FolderLock on RUN/lptpipe.lock; a folder that does not exist is made for it. The lock
     file stays when the run ends, as SceneLock's does, and check_fresh_out takes a folder holding only it for a
     new one. A run refused before it wrote anything calls discard_if_unused, so that it leaves no folder behind.
     """

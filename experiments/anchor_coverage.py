@@ -7,7 +7,7 @@ instances of an image at once, as in training. Per challenge class: the instance
 width in input pixels, the median IoU of their best anchor, and for each positive threshold the mean number of
 positive anchors per instance and the share of instances with none (nothing teaches the RPN to propose them).
 
-    python benchmarks/anchor_coverage.py --data D [--version v1.0-mini] [--split mini_val]
+    python experiments/anchor_coverage.py --data D [--version v1.0-mini] [--split mini_val]
         [--config efficientlpt-lite] [--pos-iou 0.7 0.5] [--every 4] [--min-pixels 0]
 """
 
@@ -28,10 +28,10 @@ from lptpipe.model.box_ops import box_iou
 from lptpipe.model.config import load_model_config
 from lptpipe.model.matcher import MaxIoUMatcher
 from lptpipe.model.preprocess import resize_panoptic
-from lptpipe.training.sample import triplet_sample
 from lptpipe.model.targets import build_target
 from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.taxonomy import THING_CLASSES, load_taxonomy
+from lptpipe.training.sample import triplet_sample
 
 
 def positives_per_instance(iou: torch.Tensor, matcher: MaxIoUMatcher) -> np.ndarray:

@@ -2,12 +2,12 @@
 2018), written to a new checkpoint, for comparing with the statistics `lptpipe average` gives a mean of weights
 (the members' mean).
 
-The network runs over a seeded sample of unaugmented triplets (benchmarks/heldout_loss.py's, from the train split
+The network runs over a seeded sample of unaugmented triplets (heldout_loss.py's, from the train split
 by default) in evaluation mode, except that every BatchNorm normalises by its batch and accumulates the exact mean
 of the batches' statistics (momentum None). Only the running means and variances change; the checkpoint's
 metadata is kept. Score the result with heldout_loss.py and `lptpipe run --checkpoint OUT`.
 
-    python benchmarks/recompute_batchnorm.py --data D [--version v1.0-trainval] [--split train] [--triplets 200]
+    python experiments/recompute_batchnorm.py --data D [--version v1.0-trainval] [--split train] [--triplets 200]
         [--batch-size 4] [--seed 0] [--threads 1] CHECKPOINT OUT
 """
 

@@ -2,13 +2,14 @@
 
 Each keyframe's triplet is built as training builds it (lptpipe.training.sample.triplet_sample, the [project]
 defaults), the ground truth shrunk to the network's input size as its training targets are, and the network's
-detections and fusion are read apart (EfficientLPT.detect / fuse); lptpipe.model.thing_recall says what each
-column counts.
+detections and fusion are read apart (the dense part, the RPN and the cascade run one by one as
+EfficientLPT.detect runs them, then EfficientLPT.fusion_result); thing_recall_counts.py beside this script
+says what each column counts.
 
-    python benchmarks/thing_recall.py --data D [--version v1.0-mini] [--split mini_val] [--checkpoint C]
+    python experiments/thing_recall.py --data D [--version v1.0-mini] [--split mini_val] [--checkpoint C]
         [--every 4] [--min-pixels 8] [--range-gate 0.5 [--fill-width 1.5]] [--flip-test] [--json out.json]
 
-With --flip-test the detections and semantic logits are those of the mirror test (infer.flip_test); the
+With --flip-test the detections and semantic logits are those of the flip test (infer.flip_test); the
 proposals counted are the image's own.
 """
 
@@ -21,18 +22,18 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from thing_recall_counts import COUNTS, ThingRecall
 
 from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.inference.model_backend import resolve_checkpoint
 from lptpipe.model.checkpoint import load_checkpoint
-from lptpipe.model.flip_test import mirror_range_image
+from lptpipe.model.flip_inference import flip_range_image
+from lptpipe.model.mask_redraw import input_ranges
 from lptpipe.model.preprocess import prepare_image, resize_panoptic
-from lptpipe.model.range_gate import input_ranges
-from lptpipe.training.sample import triplet_sample
-from lptpipe.model.thing_recall import COUNTS, ThingRecall
 from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.taxonomy import load_taxonomy
+from lptpipe.training.sample import triplet_sample
 
 
 def main() -> None:
@@ -67,17 +68,19 @@ def main() -> None:
             semantic, instance = resize_panoptic(panoptic, model.input_size)
             batch = prepare_image(image, model.normalisation, model.input_size)[None]
             with torch.no_grad():
-                dense, proposals = model.propose(batch)
+                # EfficientLPT.detect's steps, taken one by one to keep the RPN's proposals for counting.
+                dense = model.dense(batch)
+                proposals, _ = model.rpn(dense.pyramid, tuple(batch.shape[-2:]))
                 semantic_logits = dense.semantic_logits
                 detection = model.roi_heads(dense.pyramid, proposals, dense.semantic_feature, model.input_size)[0]
                 if args.flip_test:
-                    # The image's own pass is the one above (its proposals are counted); only the mirror's is new.
-                    mirrored = prepare_image(mirror_range_image(image), model.normalisation, model.input_size)[None]
-                    semantic_logits, (detection,) = model.merge_mirror_views(
-                        semantic_logits, [detection], *model.detect(mirrored)
+                    # The image's own pass is the one above (its proposals are counted); only the flipped view's is new.
+                    flipped = prepare_image(flip_range_image(image), model.normalisation, model.input_size)[None]
+                    semantic_logits, (detection,) = model.merge_flipped_views(
+                        semantic_logits, [detection], *model.detect(flipped)
                     )
                 ranges = input_ranges(image, model.input_size) if args.range_gate > 0 else None
-                fused = model.fuse(semantic_logits[0], detection, ranges)
+                fused = model.fusion_result(semantic_logits[0], detection, ranges)
             recall.add(semantic, instance, proposals[0], detection, fused, ranges)
             triplets += 1
     result = recall.compute()

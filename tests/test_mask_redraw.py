@@ -1,4 +1,4 @@
-"""Range-gated masks (lptpipe.model.range_gate) and their use in the panoptic fusion, on hand-computed cases."""
+"""Range-gated masks (lptpipe.model.mask_redraw) and their use in the panoptic fusion, on hand-computed cases."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from lptpipe.model.fusion import PanopticFusion
+from lptpipe.model.mask_redraw import MARGIN, input_ranges, redraw_mask_logits
 from lptpipe.model.preprocess import resize_labels
-from lptpipe.model.range_gate import MARGIN, gate_mask_logits, input_ranges
 
 NAN = float("nan")
 
@@ -59,12 +59,12 @@ def test_a_narrow_object_is_drawn_from_the_range_image():
     pasted[0, 0] = 0.5  # the network's mask: one pixel, at 10 m
     # Width 4 px x 10 m x 2 pi / 1024 = 0.25 m: tolerance 0.5 m (the least), narrower than fill_width. 9.2 m is
     # 0.8 m off, the wall at 20 m and the empty pixels are out.
-    gated = gate_mask_logits(pasted, pasted > 0, PEDESTRIAN_RANGES, 4.0, 1024, 0.5, 1.5)
+    gated = redraw_mask_logits(pasted, pasted > 0, PEDESTRIAN_RANGES, 4.0, 1024, 0.5, 1.5)
     expected = torch.tensor([[MARGIN, MARGIN, -MARGIN, -MARGIN], [MARGIN, MARGIN, -MARGIN, -MARGIN],
                              [-MARGIN, MARGIN, -MARGIN, -MARGIN]])
     torch.testing.assert_close(gated, expected, rtol=0, atol=0)
     # fill_width 0: nothing enters the mask; what lies off the depth or has no point still leaves it.
-    cut = gate_mask_logits(pasted, pasted > 0, PEDESTRIAN_RANGES, 4.0, 1024, 0.5, 0.0)
+    cut = redraw_mask_logits(pasted, pasted > 0, PEDESTRIAN_RANGES, 4.0, 1024, 0.5, 0.0)
     expected_cut = torch.tensor([[0.5, -1.0, -MARGIN, -MARGIN], [-1.0, -1.0, -MARGIN, -MARGIN],
                                  [-MARGIN, -1.0, -MARGIN, -MARGIN]])
     torch.testing.assert_close(cut, expected_cut, rtol=0, atol=0)
@@ -74,7 +74,7 @@ def test_without_a_mask_the_reference_is_the_near_quartile_of_the_box():
     ranges = torch.tensor([[5.0, 30.0, 30.0, 30.0], [5.1, 30.0, 30.0, 30.0]])
     pasted = torch.full((2, 4), -3.0)
     # Sorted: 5.0, 5.1, 30 x 6; the lower first quartile (index 1) is 5.1, where the median would be 30.
-    gated = gate_mask_logits(pasted, pasted > 0, ranges, 4.0, 1024, 0.5, 1.5)
+    gated = redraw_mask_logits(pasted, pasted > 0, ranges, 4.0, 1024, 0.5, 1.5)
     expected = torch.full((2, 4), -3.0)
     expected[:, 0] = MARGIN
     torch.testing.assert_close(gated, expected, rtol=0, atol=0)
@@ -87,14 +87,14 @@ def test_a_wide_object_keeps_its_own_mask_within_its_depth():
     pasted = torch.tensor([[1.0, 3.0, 1.0, 1.0]])
     width = 40 * 20 * 2 * math.pi / 1024
     assert 4.9 < width < 5.0
-    gated = gate_mask_logits(pasted, pasted > 0, ranges, 40.0, 1024, 0.5, 1.5)
+    gated = redraw_mask_logits(pasted, pasted > 0, ranges, 40.0, 1024, 0.5, 1.5)
     torch.testing.assert_close(gated, torch.tensor([[1.0, 3.0, 1.0, -MARGIN]]), rtol=0, atol=0)
 
 
 def test_a_box_without_points_is_left_as_drawn():
     pasted = torch.tensor([[0.7, -0.2], [1.5, -4.0]])
     ranges = torch.full((2, 2), NAN)
-    assert torch.equal(gate_mask_logits(pasted, pasted > 0, ranges, 2.0, 1024, 0.5, 1.5), pasted)
+    assert torch.equal(redraw_mask_logits(pasted, pasted > 0, ranges, 2.0, 1024, 0.5, 1.5), pasted)
 
 
 def fusion_case():

@@ -13,8 +13,9 @@ targets' resize_panoptic labels), per challenge class:
   hold no point, so nothing downstream ever reads them);
 - mask_iou: the median IoU of the best-overlapping detection's own mask (sigmoid > mask_thresh inside its box)
   with the instance, over the boxed instances, on labelled pixels; with range_gate > 0, the mask as the range
-  gate redraws it (lptpipe.model.range_gate), the one the fusion then uses.
+  gate redraws it (lptpipe.model.mask_redraw), the one the fusion then uses.
 Each image is added with ThingRecall.add and the figures read with compute, as the devkit's evaluators do.
+A diagnostic of experiments/thing_recall.py, not part of lptpipe.
 """
 
 from __future__ import annotations
@@ -76,10 +77,11 @@ class ThingRecall:
         ranges: torch.Tensor | None = None,
     ) -> None:
         """One image: its ground truth at the input size (challenge classes, instance ids, both (h, w)), the
-        RPN's proposals (EfficientLPT.propose), the cascade's detections from them (EfficientLPT.detect), their
-        fusion (EfficientLPT.fuse) and, with range_gate > 0, the ranges (h, w) the fusion gated them by."""
+        RPN's test proposals (EfficientLPT.rpn on the dense part's pyramid), the cascade's detections from them
+        (EfficientLPT.roi_heads, as EfficientLPT.detect runs it), their fusion (EfficientLPT.fusion_result) and, with
+        range_gate > 0, the ranges (h, w) the fusion gated them by."""
         if self.range_gate > 0 and ranges is None:
-            raise ValueError("range_gate > 0 needs the image's ranges (range_gate.input_ranges)")
+            raise ValueError("range_gate > 0 needs the image's ranges (mask_redraw.input_ranges)")
         semantic = np.asarray(semantic)
         instance = np.asarray(instance)
         image_size = (int(semantic.shape[0]), int(semantic.shape[1]))

@@ -1,16 +1,23 @@
-"""ThingRecall's account of where ground-truth things are lost, on a hand-made image and the real fusion."""
+"""ThingRecall's account (experiments/thing_recall_counts.py) of where ground-truth things are lost, on a
+hand-made image and the real fusion."""
 
 from __future__ import annotations
 
 import json
 import math
+import sys
+from pathlib import Path
+
+# The experiment scripts are not a package: their folder goes on sys.path, as when one of them is run. (No
+# conftest.py here: a second one would shadow tests/conftest.py, which the product tests import by name.)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 import pytest
 import torch
+from thing_recall_counts import ThingRecall
 
 from lptpipe.model.fusion import PanopticFusion
-from lptpipe.model.thing_recall import ThingRecall
 
 H, W = 8, 16
 CAR, MOTORCYCLE, PEDESTRIAN, CONE, BARRIER, DRIVEABLE = 4, 6, 7, 8, 1, 11
@@ -80,7 +87,7 @@ def test_each_instance_is_counted_where_it_was_lost():
     assert row[CONE] == [1, 1, 1, 0, 0, 0, 0, 0]
     assert result[CONE]["mistaken_for"] == {BARRIER: 1}
     assert all(result[cls]["mistaken_for"] == {} for cls in (CAR, PEDESTRIAN, MOTORCYCLE))
-    json.dumps(result)  # benchmarks/thing_recall.py --json writes it: plain numbers only
+    json.dumps(result)  # experiments/thing_recall.py --json writes it: plain numbers only
     assert result[CAR]["mask_iou"] == 1.0 and result[PEDESTRIAN]["mask_iou"] == 1.0
     assert result[MOTORCYCLE]["mask_iou"] == 0.0 and math.isnan(result[CONE]["mask_iou"])
     # A second image adds to the counts.

@@ -5,9 +5,9 @@ pixels form a comb; the mask targets fill runs of up to mask_gap void pixels bet
 (lptpipe.model.targets.fill_mask_gaps). The comb widens with the input size, and a gap left open is a comb the
 mask head must learn to draw. This prints, per input size and gap, the median share of an instance's tight box
 that its target covers (instances whose box holds at least 16 pixels), over a seeded sample of a split's triplets
-built as training builds them (benchmarks/heldout_loss.py's sample, no augmentation):
+built as training builds them (heldout_loss.py's sample, no augmentation):
 
-    python benchmarks/mask_coverage.py --data D [--version v1.0-trainval] [--split val] [--triplets 12]
+    python experiments/mask_coverage.py --data D [--version v1.0-trainval] [--split val] [--triplets 12]
         [--size 64x1024:1,3 --size 128x2048:1,3,5 --size 256x4096:1,3,7]
 """
 

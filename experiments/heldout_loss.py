@@ -8,7 +8,7 @@ losses, except that every BatchNorm layer is in eval mode: a model's running sta
 averages, are part of what it is measured on. The loss a run logs while training (batch statistics, augmented
 samples) is not comparable with these figures.
 
-    python benchmarks/heldout_loss.py --data D --version v1.0-trainval [--split val] [--triplets 120]
+    python experiments/heldout_loss.py --data D --version v1.0-trainval [--split val] [--triplets 120]
         [--batch-size 4] [--seed 0] [--threads 1] CHECKPOINT [CHECKPOINT ...]
 """
 

@@ -1,6 +1,6 @@
-"""Range-gated instance masks: a detection's mask redrawn from the range image inside its box.
+"""Mask redraw (infer.range_gate): a detection's mask redrawn from the range image inside its box.
 
-Not part of EfficientLPT (off unless infer.range_gate > 0; benchmarks/RESULTS.md, "Range-gated masks"). A mask
+Not part of EfficientLPT (off unless infer.range_gate > 0; experiments/LOG.md, "Range-gated masks"). A mask
 head on stride-4 features draws an object of a few pixels (a pedestrian is about 8 x 9 px at 64 x 1024) on
 2 x 2 cells and gets it wrong, while the range image already separates it from what lies behind: inside the
 box, the object's points are those at about its own distance. So:
@@ -47,7 +47,7 @@ def input_ranges(image: np.ndarray, input_size: Sequence[int]) -> torch.Tensor:
     return torch.from_numpy(ranges)
 
 
-def gate_mask_logits(
+def redraw_mask_logits(
     pasted: torch.Tensor,
     mask: torch.Tensor,
     ranges: torch.Tensor,
