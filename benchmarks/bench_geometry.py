@@ -39,9 +39,9 @@ import reference_geometry as ref
 import torch
 from machine import cpu_name
 
+from lptpipe.config_files import load_config_file
 from lptpipe.geometry.knn import knn_vote
 from lptpipe.geometry.projection import ProjectionParams, project_pixels, project_points
-from lptpipe.manifests import load_manifest
 
 
 def _timed(f: Callable[[], object]) -> tuple[object, float]:
@@ -115,7 +115,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.torch_threads)
 
-    stages = load_manifest("stages.toml")
+    stages = load_config_file("stages.toml")
     project_section = dict(stages["project"])
     knn_params = dict(stages["backproject"])
     if args.height is not None:

@@ -26,7 +26,7 @@ import numpy as np
 from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.pipeline.parquet_io import RowGroupReader, column_numpy
 from lptpipe.taxonomy import LABEL_DIVISOR, load_taxonomy
-from stages import accumulate, backproject, project, stitch
+from lptpipe_stages import accumulate, backproject, project, stitch
 
 
 def lptpipe(*args: str) -> None:

@@ -7,8 +7,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from lptpipe.config_files import load_config_file
 from lptpipe.errors import ConfigError
-from lptpipe.manifests import load_manifest
 
 # The panoptic label encoding shared by ground truth and submissions: class * 1000 + instance.
 LABEL_DIVISOR = 1000
@@ -54,7 +54,7 @@ class Taxonomy:
 
 @lru_cache(maxsize=1)
 def load_taxonomy() -> Taxonomy:
-    data = load_manifest("taxonomy.toml")
+    data = load_config_file("taxonomy.toml")
     general = sorted(data["general"], key=lambda g: g["index"])
     if [g["index"] for g in general] != list(range(32)):
         raise ConfigError("taxonomy.toml: general indices must be exactly 0..31")

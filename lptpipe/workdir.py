@@ -24,9 +24,9 @@ from lptpipe.pipeline.status import CELL_DONE, work_status
 from lptpipe.submission.install import install_submission
 from lptpipe.submission.validator import Problem
 from lptpipe.submission.writer import WrittenSubmission
-from stages import STAGES
-from stages.common import PipelineResources
-from stages.stitch import SCHEMA
+from lptpipe_stages import STAGES
+from lptpipe_stages.resources import PipelineResources
+from lptpipe_stages.stitch import SCHEMA
 
 FINAL_STAGE = "stitch"
 
@@ -151,7 +151,7 @@ def execute(
     show_progress: bool = True,
     digests: DigestCache | None = None,
 ) -> RunResult:
-    """Run the pipeline of `stages.STAGES` with the recorded settings; returns the runner's RunResult.
+    """Run the pipeline of `lptpipe_stages.STAGES` with the recorded settings; returns the runner's RunResult.
     digests: a DigestCache that already holds the raw inputs' digests (None: a new one)."""
     return run_pipeline(
         STAGES,

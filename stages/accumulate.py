@@ -17,7 +17,7 @@ from lptpipe.geometry.accumulate import MemberScan, check_num_scans, merge_scans
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.parquet_io import RowGroupWriter, parquet_schema
 from lptpipe.pipeline.stage import Stage, StageContext
-from stages.common import PipelineResources, keyframe_scan_files, table_files
+from lptpipe_stages.resources import PipelineResources, keyframe_scan_files, table_files
 
 SCHEMA = pa.schema(
     [

@@ -16,7 +16,7 @@ from lptpipe.geometry.knn import check_knn_params, knn_vote
 from lptpipe.panoptic_image import panoptic_ids
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.stage import Stage, StageContext
-from stages import infer, project
+from lptpipe_stages import infer, project
 
 SCHEMA = pa.schema(
     [

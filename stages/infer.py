@@ -20,8 +20,8 @@ from lptpipe.inference.params import InferParams
 from lptpipe.panoptic_image import PanopticImage
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.stage import Stage, StageContext
-from stages import accumulate, project
-from stages.common import PipelineResources, keyframe_label_files, table_files
+from lptpipe_stages import accumulate, project
+from lptpipe_stages.resources import PipelineResources, keyframe_label_files, table_files
 
 SCHEMA = pa.schema(
     [

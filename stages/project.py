@@ -14,7 +14,7 @@ from lptpipe.geometry.projection import ProjectionParams, project_pixels
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy, parquet_schema
 from lptpipe.pipeline.stage import Stage, StageContext
-from stages import accumulate
+from lptpipe_stages import accumulate
 
 SCHEMA = pa.schema(
     [

@@ -11,7 +11,7 @@ import pyarrow as pa
 
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
 from lptpipe.pipeline.stage import Stage, StageContext
-from stages import accumulate, backproject
+from lptpipe_stages import accumulate, backproject
 
 SCHEMA = pa.schema(
     [

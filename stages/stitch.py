@@ -18,7 +18,7 @@ from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_n
 from lptpipe.pipeline.stage import Stage, StageContext
 from lptpipe.tracking.later_views import LaterViewVote
 from lptpipe.tracking.stitch import StitchParams, TrackStitcher
-from stages import accumulate, segregate
+from lptpipe_stages import accumulate, segregate
 
 SCHEMA = pa.schema([("label", pa.uint16())])
 MAX_REUSE_NOTES = 5  # the manifest names the first few reused ids and counts the rest

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import reference_geometry as ref
 
+from lptpipe.config_files import load_config_file
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.knn import inverse_gaussian_weights, knn_vote
 from lptpipe.geometry.projection import ProjectionParams, project_points
-from lptpipe.manifests import load_manifest
 
 # A 3 x 3 scene around the centre pixel. With window 3 and sigma 1 the weights 1 - G are 0.796 (centre),
 # 0.876 (edges) and 0.925 (corners), so for a point at 10 m in the centre pixel:
@@ -139,7 +139,7 @@ def test_points_without_a_pixel_get_void():
 
 def test_the_stage_section_passes_as_keywords():
     # The backproject stage calls knn_vote(..., **section); the function's own defaults are RangeNet++'s.
-    section = load_manifest("stages.toml")["backproject"]
+    section = load_config_file("stages.toml")["backproject"]
     parameters = inspect.signature(knn_vote).parameters
     assert set(section) <= {name for name, p in parameters.items() if p.kind is p.KEYWORD_ONLY}
     assert {name: parameters[name].default for name in ("window", "k", "cutoff", "sigma")} == {
@@ -222,10 +222,10 @@ def test_identical_to_the_reference_on_procedural_triplets(seed):
     # Three procedural HDL-32E scans of a street merged in the current frame (about 100k points), projected
     # with the stage defaults, the ground truth ids rasterised as the label image.
     points, labels = ref.procedural_triplet(seed)
-    params = ProjectionParams.from_mapping(load_manifest("stages.toml")["project"])
+    params = ProjectionParams.from_mapping(load_config_file("stages.toml")["project"])
     projection = project_points(points, None, params)
     label_img = np.where(projection.mask, labels[np.maximum(projection.pixel_point, 0)], 0).astype(np.int32)
-    section = load_manifest("stages.toml")["backproject"]
+    section = load_config_file("stages.toml")["backproject"]
     ours = knn_vote(projection.image[0], label_img, projection.rows, projection.cols, projection.ranges, **section)
     theirs = ref.reference_knn_vote(
         projection.image[0], label_img, projection.rows, projection.cols, projection.ranges, **section
@@ -245,10 +245,10 @@ def test_identical_to_the_reference_on_a_synthetic_triplet(mini_reader):
     # A keyframe triplet of the synthetic mini dataset (real Panoptic nuScenes ids, made compact), projected
     # with the stage defaults; the label image is the ground truth of each pixel's point.
     points, valid, labels, member = ref.synthetic_triplet(mini_reader, mini_reader.scene_names[0], keyframe=2)
-    params = ProjectionParams.from_mapping(load_manifest("stages.toml")["project"])
+    params = ProjectionParams.from_mapping(load_config_file("stages.toml")["project"])
     projection = project_points(points, valid, params)
     label_img = np.where(projection.mask, labels[np.maximum(projection.pixel_point, 0)], 0).astype(np.int32)
-    section = load_manifest("stages.toml")["backproject"]
+    section = load_config_file("stages.toml")["backproject"]
     inputs = (projection.image[0], label_img, projection.rows, projection.cols, projection.ranges)
     ours = knn_vote(*inputs, **section)
     np.testing.assert_array_equal(ours, ref.reference_knn_vote(*inputs, **section))

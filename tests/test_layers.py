@@ -7,6 +7,7 @@ against the layers is still a dependency, only a hidden one.
 from __future__ import annotations
 
 import ast
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -16,14 +17,14 @@ ROOT = Path(__file__).resolve().parents[1]
 LAYERS: tuple[tuple[str, ...], ...] = (
     (
         "lptpipe.errors", "lptpipe.paths", "lptpipe.atomic", "lptpipe.locks", "lptpipe.timestamps",
-        "lptpipe.overrides", "lptpipe.manifests", "lptpipe.device",
+        "lptpipe.overrides", "lptpipe.config_files", "lptpipe.device",
     ),
     ("lptpipe.geometry", "lptpipe.data", "lptpipe.taxonomy", "lptpipe.panoptic_image"),
     ("lptpipe.model", "lptpipe.tracking", "lptpipe.evaluation", "lptpipe.submission"),
     ("lptpipe.inference",),
     ("lptpipe.training",),
     ("lptpipe.pipeline",),
-    ("stages",),
+    ("lptpipe_stages",),
     ("lptpipe.workdir",),
     ("lptpipe.commands", "lptpipe.cli", "lptpipe.__main__"),
 )
@@ -41,6 +42,8 @@ def layer_of(module: str) -> int | None:
 
 def module_name(path: Path) -> str:
     parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[0] == "stages":  # installed as lptpipe_stages (pyproject.toml's package-dir)
+        parts[0] = "lptpipe_stages"
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
@@ -91,7 +94,7 @@ def test_the_check_sees_a_violation(tmp_path):
     module.parent.mkdir(parents=True)
     module.write_text(
         "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from lptpipe.pipeline.stage import Stage\n"
-        "def f():\n    from stages import STAGES\n",
+        "def f():\n    from lptpipe_stages import STAGES\n",
         encoding="utf-8",
     )
     global ROOT
@@ -101,9 +104,9 @@ def test_the_check_sees_a_violation(tmp_path):
         assert module_name(module) == "lptpipe.model.bad"
     finally:
         ROOT = saved
-    assert "lptpipe.pipeline.stage.Stage" in targets and "stages.STAGES" in targets
+    assert "lptpipe.pipeline.stage.Stage" in targets and "lptpipe_stages.STAGES" in targets
     assert layer_of("lptpipe.pipeline.stage") > layer_of("lptpipe.model.bad")
-    assert layer_of("stages") > layer_of("lptpipe.model")
+    assert layer_of("lptpipe_stages") > layer_of("lptpipe.model")
 
 
 def package_of(module: str) -> str:
@@ -121,3 +124,11 @@ def test_no_two_packages_of_a_layer_import_each_other():
     mutual = sorted((a, b) for a, b in edges if a < b and (b, a) in edges)
     assert not mutual, f"packages that import each other: {mutual}"
 
+
+def test_every_package_is_installed():
+    # pyproject.toml lists its packages by hand (package-dir maps stages/ and manifests/), so a new folder must
+    # be added there too, or an installed (not editable) lptpipe would lack it.
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        listed = set(tomllib.load(f)["tool"]["setuptools"]["packages"])
+    found = {module_name(p.parent / "__init__.py") for p in (ROOT / "lptpipe").rglob("__init__.py")}
+    assert found | {"lptpipe_stages", "lptpipe_manifests"} == listed

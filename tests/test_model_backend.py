@@ -178,7 +178,7 @@ def run_model(data: Path, work: Path, checkpoint: Path) -> tuple[int, str]:
 def check_infer_output(work: Path, samples) -> int:
     """Invariants of every triplet's panoptic image in infer.parquet; returns the number of instances."""
     from lptpipe.pipeline.parquet_io import RowGroupReader
-    from stages import infer, project
+    from lptpipe_stages import infer, project
 
     height, width = project.image_size(work / SCENE / "project.parquet")
     total = 0

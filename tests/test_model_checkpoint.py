@@ -232,7 +232,7 @@ def _other_values(value):
 def test_every_retunable_field_exists_and_leaves_every_tensor_as_it_is() -> None:
     """RETUNABLE_FIELDS is kept by hand: a name that no longer exists, or a field in it that changes a tensor's name
     or shape (so that --init-from or retune=True would load weights that do not fit), fails here."""
-    from lptpipe.manifests import dotted_items
+    from lptpipe.config_files import dotted_items
     from lptpipe.model.checkpoint import RETUNABLE_FIELDS
     from lptpipe.model.config import ModelConfig
 

@@ -318,8 +318,8 @@ def test_triplet_sample_is_what_the_infer_stage_feeds_a_backend(mini_root: Path,
     # One code path: the pipeline's accumulate + project and the oracle give the same image and labels.
     from lptpipe.pipeline.run_config import RunSettings
     from lptpipe.workdir import execute
-    from stages import infer
-    from stages.common import PipelineResources
+    from lptpipe_stages import infer
+    from lptpipe_stages.resources import PipelineResources
 
     name = "scene-0103"
     settings = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=(name,),

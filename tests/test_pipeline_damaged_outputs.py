@@ -20,7 +20,7 @@ from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.manifest import SceneManifest
 from lptpipe.pipeline.parquet_io import RowGroupReader, parquet_row_count
-from stages import accumulate, project
+from lptpipe_stages import accumulate, project
 
 SCENE = "scene-0103"
 STAGES = ("accumulate", "project", "infer", "backproject", "segregate", "stitch")

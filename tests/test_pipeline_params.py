@@ -8,15 +8,15 @@ from lptpipe.errors import ConfigError
 from lptpipe.overrides import apply_overrides, split_override
 from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.pipeline.plan import check_stage_params
-from stages import STAGES
+from lptpipe_stages import STAGES
 
 
 def _manifest_file() -> dict:
     import tomllib
 
-    from lptpipe.manifests import manifests_dir
+    from lptpipe.config_files import config_dir
 
-    with open(manifests_dir() / "stages.toml", "rb") as f:
+    with open(config_dir() / "stages.toml", "rb") as f:
         return tomllib.load(f)
 
 

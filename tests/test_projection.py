@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import reference_geometry as ref
 
+from lptpipe.config_files import load_config_file
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.projection import (
     CHANNELS,
@@ -21,13 +22,12 @@ from lptpipe.geometry.projection import (
     project_points,
     range_image,
 )
-from lptpipe.manifests import load_manifest
 
 # 10 degrees per row from +10 down to -30, 60 degrees per column with forward at the left edge of col 3.
 # Test directions stay off the pixel borders, where float32 rounding decides.
 SMALL = ProjectionParams(height=4, width=6, fov_up_deg=10.0, fov_down_deg=-30.0)
 # The stage defaults, and the same field of view with one row per HDL-32E beam.
-STAGE = ProjectionParams.from_mapping(load_manifest("stages.toml")["project"])
+STAGE = ProjectionParams.from_mapping(load_config_file("stages.toml")["project"])
 ONE_ROW_PER_BEAM = ProjectionParams(32, STAGE.width, STAGE.fov_up_deg, STAGE.fov_down_deg)
 
 
@@ -174,7 +174,7 @@ def test_point_index_zero_counts_in_the_mask():
 
 
 def test_projection_params_from_the_stage_manifest_and_bad_values():
-    section = load_manifest("stages.toml")["project"]
+    section = load_config_file("stages.toml")["project"]
     assert (STAGE.height, STAGE.width, STAGE.fov_up_deg) == (section["height"], section["width"], section["fov_up_deg"])
     with pytest.raises(ConfigError, match="unknown \\[project\\] parameter"):
         ProjectionParams.from_mapping({**section, "heigth": 32})
@@ -330,7 +330,7 @@ def test_project_pixels_is_project_points_without_the_image():
         np.testing.assert_array_equal(getattr(pixels, name), getattr(full, name), err_msg=name)
     assert pixels.kept.sum() == (full.pixel_point >= 0).sum()
     # The stage stores these columns and infer rebuilds the pixel table from them.
-    from stages.project import pixel_point_image
+    from lptpipe_stages.project import pixel_point_image
 
     rebuilt = pixel_point_image(pixels.rows, pixels.cols, pixels.kept, params.height, params.width)
     np.testing.assert_array_equal(rebuilt, full.pixel_point)

@@ -39,7 +39,7 @@ def test_scenes_and_splits(mini_reader):
     with pytest.raises(DatasetError, match="unknown split 'minival'"):
         mini_reader.split_scene_names("minival")
     # Mini scenes come from train and val; a split gives those the version holds, in official order.
-    from lptpipe.manifests import split_scene_names
+    from lptpipe.config_files import split_scene_names
 
     val = mini_reader.split_scene_names("val")
     assert val == [s for s in split_scene_names("val") if s in set(mini_reader.scene_names)]

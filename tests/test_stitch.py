@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lptpipe.config_files import load_config_file
 from lptpipe.errors import ConfigError
-from lptpipe.manifests import load_manifest
 from lptpipe.tracking.ids import IdReused, StitchError
 from lptpipe.tracking.later_views import LaterViewVote, vote_labels
 from lptpipe.tracking.stitch import StitchParams, TrackStitcher, has_track
@@ -224,7 +224,7 @@ def test_contract_violations_are_clear_errors():
 
 
 def test_params_come_from_the_stage_manifest():
-    section = load_manifest("stages.toml")["stitch"]
+    section = load_config_file("stages.toml")["stitch"]
     params = StitchParams.from_mapping(section)
     assert params.iou_threshold == section["iou_threshold"]
     assert params.min_overlap_points == section["min_overlap_points"]
@@ -554,7 +554,7 @@ def test_vote_recovers_dropped_points_with_their_own_ids(seed):
 def test_later_view_vote_params():
     assert StitchParams().later_view_vote is False
     assert StitchParams.from_mapping({"later_view_vote": True}).later_view_vote is True
-    assert load_manifest("stages.toml")["stitch"]["later_view_vote"] is False
+    assert load_config_file("stages.toml")["stitch"]["later_view_vote"] is False
     with pytest.raises(ConfigError, match="later_view_vote must be true or false"):
         StitchParams.from_mapping({"later_view_vote": 1})
     with pytest.raises(ConfigError, match="must be an integer >= 0"):

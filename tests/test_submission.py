@@ -15,9 +15,9 @@ import pytest
 from typer.testing import CliRunner
 
 from lptpipe.cli import app
+from lptpipe.config_files import dotted_items
 from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.errors import ConfigError, DatasetError
-from lptpipe.manifests import dotted_items
 from lptpipe.submission.layout import npz_path, parse_meta_overrides, submission_json_path, submission_meta
 from lptpipe.submission.validator import (
     DecodeCounts,

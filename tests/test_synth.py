@@ -17,11 +17,11 @@ import pytest
 from typer.testing import CliRunner
 
 from lptpipe.cli import app
+from lptpipe.config_files import official_splits
 from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.data.synth import MARKER, make_dataset
 from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.geometry.transforms import make_transform, quaternion_to_matrix, transform_points
-from lptpipe.manifests import official_splits
 from lptpipe.taxonomy import load_taxonomy
 
 VERSION = "v1.0-mini"

@@ -55,7 +55,7 @@ def demo(
     from lptpipe.pipeline.run_config import RunSettings, record_settings
     from lptpipe.submission.report import render_problems
     from lptpipe.workdir import WorkDirPredictions, execute, future_data_problem, write_submission
-    from stages import STAGES
+    from lptpipe_stages import STAGES
 
     data, work, results = directory / "data", directory / "work", directory / "results"
     version, split = "v1.0-mini", "mini_val"

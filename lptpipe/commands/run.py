@@ -58,14 +58,14 @@ def run(
     reruns that stage and those after it. One failing scene does not stop the others: the command
     ends with a summary of what failed and why, and exits 1.
     """
+    from lptpipe.config_files import official_splits
     from lptpipe.data.nuscenes import NuScenesReader, check_scene_names
     from lptpipe.inference.model_backend import check_checkpoint_fits
-    from lptpipe.manifests import official_splits
     from lptpipe.pipeline.fingerprint import DigestCache
     from lptpipe.pipeline.graph import StageGraph
     from lptpipe.pipeline.run_config import RunSettings, record_settings
     from lptpipe.workdir import execute
-    from stages import STAGES
+    from lptpipe_stages import STAGES
 
     if bool(scene) == bool(split):
         raise ConfigError("give either --scene (one or more) or --split")
@@ -117,7 +117,7 @@ def check_only_inputs(work: Path, settings: RunSettings, scenes: list[str], only
     from lptpipe.pipeline.graph import StageGraph
     from lptpipe.pipeline.status import CELL_DONE, work_status
     from lptpipe.workdir import pipeline_resources
-    from stages import STAGES
+    from lptpipe_stages import STAGES
 
     graph = StageGraph(STAGES)
     needed = [name for name in graph.names if only_stage in graph.downstream_of(name) and name != only_stage]

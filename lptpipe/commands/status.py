@@ -20,7 +20,7 @@ def status(
     from lptpipe.pipeline.run_config import load_settings
     from lptpipe.pipeline.status import render_status, work_status
     from lptpipe.workdir import pipeline_resources
-    from stages import STAGES
+    from lptpipe_stages import STAGES
 
     settings = load_settings(work)
     if fast:

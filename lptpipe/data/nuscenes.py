@@ -21,10 +21,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from lptpipe.atomic import atomic_write_text
+from lptpipe.config_files import official_splits
 from lptpipe.data.npz import MissingKeyError, read_npz_array
 from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.geometry.transforms import make_transform
-from lptpipe.manifests import official_splits
 
 log = logging.getLogger("lptpipe.data")
 

@@ -578,7 +578,7 @@ def project_points(points: np.ndarray, valid: np.ndarray | None, params: Project
 @dataclass(frozen=True, eq=False)
 class PixelProjection:
     """What the project stage records: each point's pixel and range, and whether its pixel keeps it
-    (the (H, W) table of holders follows from these: stages.project.pixel_point_image)."""
+    (the (H, W) table of holders follows from these: lptpipe_stages.project.pixel_point_image)."""
 
     rows: np.ndarray  # (N,) int32, -1 for an invalid point
     cols: np.ndarray  # (N,) int32, -1 for an invalid point

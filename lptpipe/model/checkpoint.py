@@ -22,8 +22,8 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from lptpipe.atomic import atomic_write
+from lptpipe.config_files import dotted_items
 from lptpipe.errors import ConfigError
-from lptpipe.manifests import dotted_items
 from lptpipe.model.config import ModelConfig
 from lptpipe.model.efficientlpt import EfficientLPT, build_efficientlpt
 from lptpipe.model.normalisation import Normalisation

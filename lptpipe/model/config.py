@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lptpipe.config_files import config_dir, load_toml
 from lptpipe.errors import ConfigError
-from lptpipe.manifests import load_toml, manifests_dir
 
 MODELS_FOLDER = "models"
 FEATURE_STRIDES = (4, 8, 16, 32)  # the backbone's four feature levels; the anchors and RoI levels follow them
@@ -316,7 +316,7 @@ def _build(cls: type, data: Any, where: str) -> Any:
 
 def model_config_names() -> list[str]:
     """The named configurations in manifests/models/."""
-    return sorted(p.stem for p in (manifests_dir() / MODELS_FOLDER).glob("*.toml"))
+    return sorted(p.stem for p in (config_dir() / MODELS_FOLDER).glob("*.toml"))
 
 
 def load_model_config(name_or_path: str | Path) -> ModelConfig:
@@ -327,7 +327,7 @@ def load_model_config(name_or_path: str | Path) -> ModelConfig:
         if not path.is_file():
             raise ConfigError(f"{path}: model config file not found")
     else:
-        path = manifests_dir() / MODELS_FOLDER / f"{text}.toml"
+        path = config_dir() / MODELS_FOLDER / f"{text}.toml"
         if not path.is_file():
             raise ConfigError(
                 f"unknown model config {text!r}; the named ones are {', '.join(model_config_names())} "

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from lptpipe.config_files import config_dir, load_toml
 from lptpipe.errors import ConfigError
-from lptpipe.manifests import load_toml, manifests_dir
 
 StageParams = dict[str, dict[str, Any]]  # section (usually the stage name) -> parameter -> value
 
@@ -15,7 +15,7 @@ STAGES_MANIFEST = "stages.toml"
 
 def load_stage_defaults(path: str | Path | None = None) -> StageParams:
     """The default parameters of every stage; `path` defaults to the installed manifests/stages.toml."""
-    path = Path(path) if path is not None else manifests_dir() / STAGES_MANIFEST
+    path = Path(path) if path is not None else config_dir() / STAGES_MANIFEST
     data = load_toml(path)
     for section, values in data.items():
         if not isinstance(values, dict):

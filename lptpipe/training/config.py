@@ -7,8 +7,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from lptpipe.config_files import load_config_file
 from lptpipe.errors import ConfigError
-from lptpipe.manifests import load_manifest
 from lptpipe.training.schedule import LearningRateSchedule
 
 TRAINING_MANIFEST = "training.toml"
@@ -107,7 +107,7 @@ class TrainingConfig:
 
 
 def training_tables() -> dict[str, Any]:
-    return load_manifest(TRAINING_MANIFEST)
+    return load_config_file(TRAINING_MANIFEST)
 
 
 def load_training_config(model_name: str) -> TrainingConfig:

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lptpipe.config_files import load_config_file
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.accumulate import check_num_scans
-from lptpipe.manifests import load_manifest
 from lptpipe.overrides import apply_overrides
 from lptpipe.training.config import TrainingConfig, load_training_config
 from lptpipe.training.loop import TrainingSetup, find_backbone, resolve_device
@@ -54,7 +54,7 @@ class TrainOptions:
 
 
 def _pipeline_sections() -> dict[str, dict[str, Any]]:
-    stages = load_manifest("stages.toml")
+    stages = load_config_file("stages.toml")
     return {"project": dict(stages["project"]), "accumulate": dict(stages["accumulate"])}
 
 

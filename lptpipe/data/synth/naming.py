@@ -21,8 +21,8 @@ from datetime import datetime, timedelta, timezone
 
 import numpy as np
 
+from lptpipe.config_files import official_splits
 from lptpipe.errors import ConfigError
-from lptpipe.manifests import official_splits
 
 VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
 # The four nuScenes locations; Singapore drives on the left, Boston on the right.

@@ -13,9 +13,9 @@ from typing import Any
 from lptpipe.errors import ConfigError
 
 
-def manifests_dir() -> Path:
+def config_dir() -> Path:
     """The folder that holds the installed manifests."""
-    return Path(str(resources.files("manifests")))
+    return Path(str(resources.files("lptpipe_manifests")))
 
 
 def load_toml(path: Path) -> dict[str, Any]:
@@ -39,15 +39,15 @@ def dotted_items(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def load_manifest(name: str) -> dict[str, Any]:
+def load_config_file(name: str) -> dict[str, Any]:
     """A TOML manifest by its path relative to the manifests folder, e.g. 'stages.toml'."""
-    return load_toml(manifests_dir() / name)
+    return load_toml(config_dir() / name)
 
 
 @lru_cache(maxsize=1)
 def official_splits() -> dict[str, tuple[str, ...]]:
     """The devkit's split lists (create_splits_scenes), split name -> scene names in official order."""
-    path = manifests_dir() / "splits.json"
+    path = config_dir() / "splits.json"
     with open(path) as f:
         data = json.load(f)
     return {name: tuple(scenes) for name, scenes in data["splits"].items()}
