@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from lptpipe.errors import ConfigError
+
 
 def train(
     out: Annotated[
@@ -15,7 +17,8 @@ def train(
             "--out",
             help="Run folder: run.json (what the run is), log.jsonl (loss and lr per iteration), checkpoints/ "
             "(the last checkpoint) and, at the end, model.safetensors (the trained model, for "
-            "`lptpipe run --backend model --checkpoint`). Must be new or empty unless --resume.",
+            "`lptpipe run --backend model --checkpoint`). Must be new or empty unless --resume. With --recipe: the "
+            "recipe's folder, a run folder a step (see --recipe).",
         ),
     ],
     data: Annotated[
@@ -125,19 +128,54 @@ def train(
         ),
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars.")] = False,
+    recipe: Annotated[
+        str | None,
+        typer.Option(
+            "--recipe",
+            help="Train by a recipe instead of one run: a TOML file, or the name of one in manifests/recipes (e.g. "
+            "efficientlpt-lite-shipped, the shipped model's). Its runs and averages go in --out, each in its "
+            "folder (01-first, 02-cycle2, ..., 12-round1-sibling1, 12-round1-mean, ...), each run from the model "
+            "before it; --out/model.safetensors is the last one and --out/recipe.toml the recipe. The same command "
+            "again resumes: a step with its model is kept, one with a checkpoint resumed. Takes --data, --version, "
+            "--split, --device, --threads, --workers, --checkpoint-every and --quiet; the recipe gives the rest.",
+        ),
+    ] = None,
 ) -> None:
     """Train EfficientLPT on the accumulated triplets (t-2, t-1, t) of a split.
 
     Samples are projected exactly as `lptpipe run` projects them. SGD with momentum, linear warm-up from
     lr/3, step decay, weight decay, gradient clipping; input normalisation statistics are computed from
     the training split and stored in the checkpoint. Losses and the learning rate go to RUN/log.jsonl.
+
+    With --recipe, the runs and weight averages of a recipe (lptpipe/training/recipe.py) instead: a first run,
+    cycles each started from the model before it, rounds of siblings averaged into one.
     """
-    from lptpipe.training.loop import run_training
-    from lptpipe.training.resolve import TrainOptions, resolve
-    from lptpipe.training.run_dir import RunLock
+    from lptpipe.training.recipe import load_recipe, recipe_path, run_recipe, train_in_folder
+    from lptpipe.training.resolve import TrainOptions
 
     def echo(message: str) -> None:
         typer.echo(message, err=True)
+
+    if recipe is not None:
+        given = {
+            "--config": config is not None,
+            "--iters": iters is not None,
+            "--batch-size": batch_size is not None,
+            "--lr": lr is not None,
+            "--seed": seed is not None,
+            "--set": bool(set_),
+            "--init-from": init_from is not None,
+            "--init-imagenet": init_imagenet is not None,
+            "--resume": resume,
+        }
+        refused = [name for name, present in given.items() if present]
+        if refused:
+            raise ConfigError(f"--recipe cannot be combined with {', '.join(refused)}: the recipe gives every run's "
+                              "settings, and the same command again resumes it")
+        common = TrainOptions(out=out, data=data, version=version, split=split, device=device, workers=workers,
+                              threads=threads, checkpoint_every=checkpoint_every, progress=not quiet)
+        run_recipe(load_recipe(recipe_path(recipe)), common, echo)
+        return
 
     options = TrainOptions(
         out=out,
@@ -159,12 +197,4 @@ def train(
         overrides=tuple(set_ or ()),
         progress=not quiet,
     )
-    # Locked before resolve reads the folder: what it checks (fresh, same run, latest checkpoint) stays true.
-    lock = RunLock(out)
-    with lock:
-        try:
-            setup, resuming = resolve(options, echo)
-            run_training(setup, resume=resuming)
-        except BaseException:
-            lock.discard_if_unused()  # a run refused before it wrote anything leaves no folder
-            raise
+    train_in_folder(options, echo)

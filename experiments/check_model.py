@@ -1,9 +1,9 @@
 """A model to ship must load and run on the CPU and be at most 20 MB (issue 6): prints its size, parameters and
 input normalisation, exits 1 otherwise. With --log, also the loss of a run's log.jsonl, first 100 -> last 100.
 
-    python benchmarks/check_model.py MODEL.safetensors [--log RUN/log.jsonl]
+    python experiments/check_model.py MODEL.safetensors [--log RUN/log.jsonl]
 
-Used by benchmarks/train_default.sh before it installs a model and by benchmarks/gpu_fetch.sh on what a GPU
+Used by experiments/train_default.sh before it installs a model and by experiments/gpu_fetch.sh on what a GPU
 machine brought back.
 """
 

@@ -2,8 +2,8 @@
 # A model in parts small enough for the device tool to bring back (no file of 16 MiB or more; the lite model is
 # 16.8 MB), and back in one piece, checked against the sha256 taken before the split:
 #
-#   benchmarks/model_parts.sh split MODEL OUT   # OUT/model.safetensors.part-00, -01, ... and .sha256
-#   benchmarks/model_parts.sh join FROM DEST    # FROM's parts joined into DEST if the sha256 matches, else exit 1
+#   experiments/model_parts.sh split MODEL OUT   # OUT/model.safetensors.part-00, -01, ... and .sha256
+#   experiments/model_parts.sh join FROM DEST    # FROM's parts joined into DEST if the sha256 matches, else exit 1
 set -euo pipefail
 case "${1:-}" in
   split)
@@ -34,7 +34,7 @@ case "${1:-}" in
     echo "joined $dest (sha256 $found)"
     ;;
   *)
-    echo "usage: benchmarks/model_parts.sh split MODEL OUT | join FROM DEST" >&2
+    echo "usage: experiments/model_parts.sh split MODEL OUT | join FROM DEST" >&2
     exit 2
     ;;
 esac
