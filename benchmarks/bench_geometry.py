@@ -30,8 +30,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-# The references are the ones tests/test_projection.py and tests/test_knn.py compare against.
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+# The references are the ones tests/geometry/test_geometry_projection.py and test_geometry_knn.py
+# compare against.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "geometry"))
 
 import numba
 import numpy as np

@@ -1,4 +1,5 @@
-"""Record what the shipped model scores on the test suite's fixture dataset, for tests/test_shipped_model.py.
+"""Record what the shipped model scores on the test suite's fixture dataset, for
+tests/inference/test_inference_shipped_model.py.
 
 The fixture is the synthetic v1.0-mini dataset of tests/conftest.py (seed 0, 5 keyframes per scene,
 normal traffic); the shipped model never saw seed 0. The pipeline runs with the model backend on

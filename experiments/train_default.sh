@@ -68,7 +68,7 @@ if [ "$INSTALL" = 1 ]; then
   mkdir -p "$(dirname "$ASSET")"
   cp "$MODEL" "$ASSET.tmp" && mv "$ASSET.tmp" "$ASSET"
   echo "installed $ASSET"
-  # What the installed model scores on the test fixture (tests/test_shipped_model.py checks it).
+  # What the installed model scores on the test fixture (tests/inference/test_inference_shipped_model.py checks it).
   "$PYTHON" benchmarks/record_shipped_metrics.py --checkpoint "$ASSET"
 fi
 

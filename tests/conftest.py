@@ -12,6 +12,8 @@
   the new dataroot. Break that copy freely. Rewrite a hard-linked file by replacing it (write a new file
   and rename, or unlink first), never by writing into it, which would change the shared original.
 - `cli(*args)`: (exit code, output) of an lptpipe command.
+- `mini_scene` (session): mini_reader's scene-0103; `mini_samples` (session): triplet_sample (image, panoptic)
+  of each of its keyframes at the native size, with the stage-default projection. Read-only.
 - `assert_same_as_devkit(ours, theirs)`: two metric JSON trees equal to the last bit, keys in the same order.
 """
 
@@ -23,6 +25,7 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from lptpipe.data.nuscenes import NuScenesReader
@@ -111,3 +114,18 @@ def broken_copy(mini_root: Path, tmp_path: Path) -> Callable[[], Path]:
         return dst
 
     return make
+
+
+@pytest.fixture(scope="session")
+def mini_scene(mini_reader):
+    return mini_reader.scene("scene-0103")
+
+
+@pytest.fixture(scope="session")
+def mini_samples(mini_scene) -> list[tuple[np.ndarray, object]]:
+    from lptpipe.geometry.projection import ProjectionParams
+    from lptpipe.pipeline.params import load_stage_defaults
+    from lptpipe.training.sample import triplet_sample
+
+    params = ProjectionParams.from_mapping(load_stage_defaults()["project"])
+    return [triplet_sample(mini_scene, t, params) for t in range(len(mini_scene.keyframes))]

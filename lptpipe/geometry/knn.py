@@ -18,7 +18,7 @@ For each point, the window x window pixels around its pixel are its candidate ne
 A point without a pixel (row or col -1: an invalid point of the projection) gets label 0 (void).
 
 O(P * window^2) time, O(P) memory beyond a few image-sized buffers; numba, serial. Exact shortcuts
-keep it fast, and the result is that of the sort-based procedure (tests/reference_geometry.py):
+keep it fast, and the result is that of the sort-based procedure (tests/geometry/reference_geometry.py):
 - a point whose window holds, among its non-empty pixels and its own pixel, a single label gets that
   label at once (only those pixels can vote): most points inside a segment; and so does a point whose
   valid neighbours all carry its pixel's label (a segment's edge against a depth jump);

@@ -19,7 +19,7 @@ Frame and image conventions (nuScenes LIDAR_TOP, which is mounted with a yaw of 
 Ranges and angles are defined in float32, the precision the points are stored in, as numpy's ufuncs
 compute them (numpy's float32 arctan2); the binning into pixels runs in float64 and the per-pixel scatter
 in numba. The results are exactly those of the sort-based RangeNet++ procedure
-(tests/reference_geometry.py) on the same machine (numpy's arctan2 may differ in the last bit
+(tests/geometry/reference_geometry.py) on the same machine (numpy's arctan2 may differ in the last bit
 between CPUs). project_points and project_pixels reach the same pixels with numpy's arctan2 for only the
 points near a pixel edge (see _bin_away_from_edges).
 """
@@ -413,10 +413,10 @@ _PI = np.float32(math.pi)
 _ZERO = np.float32(0.0)
 _ONE = np.float32(1.0)
 # How close (radians) to a pixel edge a point's approximate angle may come and still be binned by it. The
-# approximation is off by at most 4e-7 (tests/test_projection.py measures it); numpy's float32 arctan2 by a
-# few float32 ulps of pi, 2.4e-7 each (glibc's atan2f within one ulp; numpy's AVX-512 loop, from SVML, within
-# four, numpy PR 19478); the float32 pixel position by a few roundings (under 1e-6 radians). 1e-5 is over
-# four times the worst case of all of them together, and sends about 1 % of a triplet's points to numpy.
+# approximation is off by at most 4e-7 (tests/geometry/test_geometry_projection.py measures it); numpy's
+# float32 arctan2 by a few float32 ulps of pi, 2.4e-7 each (glibc's atan2f within one ulp; numpy's AVX-512 loop,
+# from SVML, within four, numpy PR 19478); the float32 pixel position by a few roundings (under 1e-6 radians).
+# 1e-5 is over four times the worst case of all of them together, and sends about 1 % of a triplet's points to numpy.
 ANGLE_MARGIN = 1e-5
 
 

@@ -10,7 +10,7 @@ import ast
 import tomllib
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # Lowest first. A module belongs to the first prefix that names it (the longest prefixes are listed where a
 # package's modules sit in different layers).

@@ -25,7 +25,7 @@ from lptpipe.training.recipe import (
 )
 
 POS = "model.rpn.pos_iou_thresh=0.5"
-# The lite network shrunk to what trains in a fraction of a second a step (tests/test_training_run.py's TINY), by
+# The lite network shrunk to what trains in a fraction of a second a step (test_training_run.py's TINY), by
 # the recipe's sets, which every run takes: a cycle's network must be the one before it.
 TINY_SETS = (
     "model.input_height=32", "model.input_width=256", "model.fpn_channels=32",

@@ -1,6 +1,6 @@
 """The flip test (lptpipe.model.flip_inference) on hand-made images and detections, and on a real synthetic scan.
 
-Through the network and the model backend: tests/test_model_backend.py."""
+Through the network and the model backend: tests/inference/test_inference_model_backend.py."""
 
 from __future__ import annotations
 

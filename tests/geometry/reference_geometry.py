@@ -19,7 +19,8 @@ They make the same decisions as lptpipe so that their outputs are identical arra
 - the vote excludes only the invalid bin, so void (0) can win (EfficientLPS), and torch.argmax returns the
   first maximum, i.e. ties go to the lowest id.
 Also test clouds: a procedural HDL-32E street (no dataset needed) and a triplet of a synthetic dataset.
-Not shipped in lptpipe; used by tests/test_projection.py, tests/test_knn.py and benchmarks/bench_geometry.py.
+Not shipped in lptpipe; used by test_geometry_projection.py and test_geometry_knn.py beside it and by
+benchmarks/bench_geometry.py.
 """
 
 from __future__ import annotations
