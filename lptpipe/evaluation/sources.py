@@ -17,19 +17,15 @@ from typing import Protocol
 import numpy as np
 
 from lptpipe.data.npz import MissingKeyError, read_npz_array
-from lptpipe.errors import LptpipeError
+from lptpipe.errors import PathError
 from lptpipe.taxonomy import LABEL_DIVISOR, NUM_CHALLENGE_CLASSES
 
 MAX_LABEL = (NUM_CHALLENGE_CLASSES - 1) * LABEL_DIVISOR + LABEL_DIVISOR - 1  # 16999
 
 
-class PredictionError(LptpipeError):
-    """A prediction is missing or unusable. The message names where it came from and the problem."""
-
-    def __init__(self, where: str | Path, problem: str) -> None:
-        self.where = str(where)
-        self.problem = problem
-        super().__init__(f"{self.where}: {problem}")
+class PredictionError(PathError):
+    """A prediction is missing or unusable: its file, or the keyframe a callable source failed on, and the
+    problem."""
 
 
 class PredictionSource(Protocol):
