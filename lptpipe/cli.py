@@ -1,7 +1,8 @@
 """The `lptpipe` command line.
 
 Each command's body lives in `lptpipe/commands/<name>.py`; this module only assembles them, and
-turns lptpipe's own errors into one clear message and a non-zero exit code.
+turns lptpipe's own errors, and a file system's (read-only, full), into one clear message and a non-zero exit
+code.
 Command modules import heavy libraries (torch, numba code) inside their functions, so that
 `lptpipe --help` stays fast.
 """
@@ -13,6 +14,7 @@ import sys
 
 import typer
 
+from lptpipe.atomic import describe_os_error
 from lptpipe.errors import LptpipeError
 
 app = typer.Typer(
@@ -64,6 +66,10 @@ def main() -> None:
         app()
     except LptpipeError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
+    except OSError as e:
+        # A folder made read-only, a full disk, a quota: the file and the cause, as lptpipe's own errors say them.
+        typer.secho(f"error: {describe_os_error(e)}", fg=typer.colors.RED, err=True)
         sys.exit(2)
     except KeyboardInterrupt:
         _say_interrupted()

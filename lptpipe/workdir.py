@@ -20,7 +20,7 @@ from lptpipe.pipeline.parquet_io import RowGroupReader, column_numpy
 from lptpipe.pipeline.result import RunResult
 from lptpipe.pipeline.run_config import RunSettings, load_settings
 from lptpipe.pipeline.runner import run_pipeline
-from lptpipe.pipeline.status import CELL_DONE, work_status
+from lptpipe.pipeline.status import CELL_DONE, record_found_damage, work_status
 from lptpipe.submission.install import install_submission
 from lptpipe.submission.validator import Problem
 from lptpipe.submission.writer import WrittenSubmission
@@ -42,10 +42,13 @@ def unfinished_scenes(work_dir: Path, scenes: Sequence[str], settings: RunSettin
     stage, whose fingerprint chains those of every stage before it with the recorded settings, the code and the
     raw inputs' content. stitch's file can be done and still hold labels of an earlier parameter (after `--only
     backproject`, say) or of changed scans. The intermediates themselves are not needed (a user may have deleted
-    them to free disk); the raw inputs are, to be hashed.
+    them to free disk); the raw inputs are, to be hashed. The final stage's files are hashed too, as they are about
+    to be read: one whose bytes are not those recorded is damaged, and recorded so, for `lptpipe resume` to redo.
     """
     settings = settings if settings is not None else load_settings(work_dir)
-    table = work_status(work_dir, scenes, STAGES, settings.params(), pipeline_resources(settings))
+    table = work_status(work_dir, scenes, STAGES, settings.params(), pipeline_resources(settings),
+                        verify=(FINAL_STAGE,))
+    record_found_damage(table)
     out = {}
     for scene in scenes:
         cell = table.cell(scene, FINAL_STAGE)
@@ -61,7 +64,7 @@ def describe_unfinished(work_dir: Path, unfinished: Mapping[str, str], of: str) 
     return (
         f"{work_dir}: {len(unfinished)} scene(s) of {of} have not finished with the recorded settings: "
         f"{shown}{more}; "
-        f"run `lptpipe resume --work {work_dir}` (it reruns what is stale, failed or missing) or see "
+        f"run `lptpipe resume --work {work_dir}` (it reruns what is stale, failed, missing or damaged) or see "
         f"`lptpipe status --work {work_dir}`"
     )
 
@@ -137,7 +140,8 @@ class WorkDirPredictions:
 
 
 def pipeline_resources(settings: RunSettings) -> PipelineResources:
-    return PipelineResources(dataroot=settings.dataroot, version=settings.version, checkpoint=settings.checkpoint)
+    return PipelineResources(dataroot=settings.dataroot, version=settings.version, checkpoint=settings.checkpoint,
+                             allow_symlinks_outside=settings.allow_symlinks_outside)
 
 
 def execute(

@@ -11,7 +11,7 @@ from lptpipe.errors import DatasetError
 # The tables every stage that reads the dataset depends on: a changed pose or file name must rerun it.
 TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor")
 
-_READERS: dict[tuple[str, str], NuScenesReader] = {}
+_READERS: dict[tuple[str, str, bool], NuScenesReader] = {}
 
 
 @dataclass(frozen=True)
@@ -24,13 +24,14 @@ class PipelineResources:
     dataroot: str
     version: str
     checkpoint: str | None = None  # the model backend's checkpoint (infer.backend = "model")
+    allow_symlinks_outside: bool = False  # the run's --allow-symlinks-outside (NuScenesReader's option)
 
     @property
     def reader(self) -> NuScenesReader:
-        key = (str(Path(self.dataroot).resolve()), self.version)
+        key = (str(Path(self.dataroot).resolve()), self.version, self.allow_symlinks_outside)
         reader = _READERS.get(key)
         if reader is None:
-            reader = NuScenesReader(self.dataroot, self.version)
+            reader = NuScenesReader(self.dataroot, self.version, allow_symlinks_outside=self.allow_symlinks_outside)
             _READERS[key] = reader
         return reader
 

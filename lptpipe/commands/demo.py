@@ -9,6 +9,7 @@ import typer
 
 from lptpipe.errors import ConfigError
 from lptpipe.paths import check_folder_target
+from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
 
 def demo(
@@ -36,6 +37,8 @@ def demo(
             "(repeatable); the stages it changes rerun.",
         ),
     ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
+    progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
 ) -> None:
     """Make the synthetic mini dataset if it is missing, run the pipeline on mini_val, write and validate
     the challenge submission, and print the metrics (the official devkit's numbers, computed by lptpipe).
@@ -51,7 +54,7 @@ def demo(
     from lptpipe.data.synth import make_dataset
     from lptpipe.evaluation.evaluate import fed_evaluator
     from lptpipe.evaluation.table import render_table, render_tq_table
-    from lptpipe.inference.model_backend import check_checkpoint_fits
+    from lptpipe.inference.model_backend import check_checkpoint_option
     from lptpipe.pipeline.run_config import RunSettings, record_settings
     from lptpipe.submission.report import render_problems
     from lptpipe.workdir import WorkDirPredictions, execute, future_data_problem, write_submission
@@ -69,7 +72,7 @@ def demo(
     )
     params = settings.checked_params(STAGES)  # a bad --set stops the demo before any data is made or anything recorded
     check_folder_target(directory, "--dir")
-    check_checkpoint_fits(checkpoint, params)
+    check_checkpoint_option(checkpoint, params)
     if (data / version).is_dir():
         check_reused_dataset(data, seed, keyframes)
         typer.echo(f"dataset: reusing {data}", err=True)
@@ -82,7 +85,8 @@ def demo(
     scenes = reader.whole_split_scene_names(split)  # the submission and the score need all of mini_val
     settings = dataclasses.replace(settings, scenes=tuple(scenes))
     record_settings(work, settings)
-    result = execute(work, settings, scenes=scenes)
+    bars = show_bars(progress, quiet)
+    result = execute(work, settings, scenes=scenes, show_progress=bars)
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)
@@ -100,7 +104,7 @@ def demo(
     else:
         typer.echo(f"submission: {results} is valid ({keyframes_written} keyframes)", err=True)
 
-    evaluator = fed_evaluator(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking")
+    evaluator = fed_evaluator(reader, split, WorkDirPredictions(work, reader, scenes), task="tracking", progress=bars)
     metrics, by_class = evaluator.result(), evaluator.tq_by_class()
     write_json(directory / "metrics.json", metrics)
     write_json(tq_breakdown_path(directory / "metrics.json"), by_class)

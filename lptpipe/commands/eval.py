@@ -7,7 +7,9 @@ from typing import Annotated
 
 import typer
 
+from lptpipe.data.tables import ALLOW_SYMLINKS_HELP
 from lptpipe.errors import ConfigError, LptpipeError
+from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
 _DATA_HELP = "With --results: nuScenes dataset root (holds <version>/ tables and panoptic/<version>/ ground truth)."
 _VERSION_HELP = "With --results: dataset version, v1.0-trainval or v1.0-mini (v1.0-test has no ground truth)."
@@ -20,7 +22,6 @@ _MIN_POINTS_HELP = ("Instances with fewer points are no FP/FN in PQ (and need mo
 _OUT_HELP = ("Where to write the metrics JSON (the devkit's <task>-result.json structure). "
              "Default with --work: <work>/metrics-<split>-<task>.json.")
 _WORK_HELP = "A pipeline work dir (lptpipe run): score its finished labels directly, without a submission."
-_PROGRESS_HELP = "Show a progress bar on stderr."
 
 
 class InvalidSubmissionError(LptpipeError):
@@ -48,7 +49,12 @@ def eval_command(
     task: Annotated[str | None, typer.Option("--task", help=_TASK_HELP)] = None,
     min_inst_points: Annotated[int, typer.Option("--min-inst-points", min=0, help=_MIN_POINTS_HELP)] = 15,
     out: Annotated[Path | None, typer.Option("--out", help=_OUT_HELP)] = None,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress", help=_PROGRESS_HELP)] = True,
+    progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
+    allow_symlinks_outside: Annotated[
+        bool, typer.Option("--allow-symlinks-outside", help=f"With --results: {ALLOW_SYMLINKS_HELP} With --work: "
+                           "the run's choice holds (lptpipe run records it).")
+    ] = False,
 ) -> None:
     """Score a Panoptic nuScenes submission, or a pipeline run, exactly as the official devkit does, and faster.
 
@@ -81,7 +87,7 @@ def eval_command(
     if results is not None:
         if data is None or version is None or out is None:
             raise ConfigError("--results needs --data, --version and --out")
-        reader = NuScenesReader(data, version)
+        reader = NuScenesReader(data, version, allow_symlinks_outside=allow_symlinks_outside)
         problems = validate_submission(results, reader, split, task=task)
         if problems:
             raise InvalidSubmissionError(results, problems)
@@ -98,7 +104,11 @@ def eval_command(
         if data is not None or version is not None:
             raise ConfigError("--work scores the dataset its run used: leave out --data and --version")
         settings = load_settings(work)
-        reader = NuScenesReader(settings.dataroot, settings.version)
+        if allow_symlinks_outside and not settings.allow_symlinks_outside:
+            raise ConfigError(f"--work scores the dataset as its run read it, and the run of {work} did not allow "
+                              f"symbolic links out of the dataset root: rerun `lptpipe run --work {work} ... "
+                              f"--allow-symlinks-outside` to record it (what is current is not rerun)")
+        reader = settings.reader()
         version = settings.version
         scenes = reader.whole_split_scene_names(split)
         not_run = [s for s in scenes if s not in settings.scenes]
@@ -114,7 +124,7 @@ def eval_command(
         source = str(work)
 
     evaluator = fed_evaluator(reader, split, predictions, task=scored_task, min_inst_points=min_inst_points,
-                              progress=progress)
+                              progress=show_bars(progress, quiet))
     metrics = evaluator.result()
     write_json(out, metrics)
     typer.echo(render_table(metrics, title=f"Panoptic nuScenes {scored_task}, {version} {split}, "

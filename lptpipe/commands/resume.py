@@ -7,18 +7,28 @@ from typing import Annotated
 
 import typer
 
+from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
+
 
 def resume(
     work: Annotated[Path, typer.Option("--work", help="Work dir of an earlier `lptpipe run`.")],
     jobs: Annotated[
         int | None, typer.Option("--jobs", min=1, help="Scenes in parallel (default: as the run was started).")
     ] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
+    progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
+    from_stage: Annotated[
+        str | None,
+        typer.Option("--from", help="Rerun this stage and every stage after it in every scene, whatever their state "
+                     "(e.g. outputs an older lptpipe wrote, without a recorded sha256, that you suspect damaged)."),
+    ] = None,
 ) -> None:
     """Continue a run with the settings recorded in <work>/run.json.
 
     Stages that are done and current are skipped; those that failed, were killed, or whose inputs or
-    parameters changed run again, with everything after them.
+    parameters changed run again, with everything after them. An output whose file is gone or whose footer is
+    damaged is rebuilt; one recorded damaged (its bytes changed: see `lptpipe status --verify`), or found
+    damaged as a stage is about to read it, is rebuilt with every stage after it.
     """
     from lptpipe.inference.model_backend import check_checkpoint_fits
     from lptpipe.pipeline.run_config import load_settings
@@ -26,7 +36,7 @@ def resume(
 
     settings = load_settings(work)
     check_checkpoint_fits(settings.checkpoint, settings.params())
-    result = execute(work, settings, jobs=jobs, show_progress=not quiet)
+    result = execute(work, settings, jobs=jobs, from_stage=from_stage, show_progress=show_bars(progress, quiet))
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)

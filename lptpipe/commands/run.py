@@ -7,7 +7,10 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from lptpipe.data.tables import ALLOW_SYMLINKS_HELP
 from lptpipe.errors import ConfigError
+from lptpipe.paths import check_not_precious
+from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
 if TYPE_CHECKING:
     from lptpipe.pipeline.fingerprint import DigestCache
@@ -50,7 +53,13 @@ def run(
     only_stage: Annotated[
         str | None, typer.Option("--only", help="Rerun only this stage (its inputs must be done and current).")
     ] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
+    progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
+    allow_symlinks_outside: Annotated[
+        bool,
+        typer.Option("--allow-symlinks-outside", help=f"{ALLOW_SYMLINKS_HELP} Recorded in the work dir: resume, "
+                     "status, submit and eval --work read the dataset the same way."),
+    ] = False,
 ) -> None:
     """Run accumulate, project, infer, backproject, segregate and stitch for each scene.
 
@@ -60,7 +69,7 @@ def run(
     """
     from lptpipe.config_files import official_splits
     from lptpipe.data.nuscenes import NuScenesReader, check_scene_names
-    from lptpipe.inference.model_backend import check_checkpoint_fits
+    from lptpipe.inference.model_backend import check_checkpoint_option
     from lptpipe.pipeline.fingerprint import DigestCache
     from lptpipe.pipeline.graph import StageGraph
     from lptpipe.pipeline.run_config import RunSettings, record_settings
@@ -70,9 +79,8 @@ def run(
     if bool(scene) == bool(split):
         raise ConfigError("give either --scene (one or more) or --split")
     StageGraph(STAGES).select(from_stage, only_stage)  # an unknown stage fails here, before anything is recorded
-    if Path(work).resolve() == Path(data).resolve():
-        raise ConfigError(f"--work {work} is the dataset root: give the run a folder of its own")
-    reader = NuScenesReader(data, version)
+    check_not_precious(work, "--work", dataset_root=data, effect="a run writes its intermediates and manifests there")
+    reader = NuScenesReader(data, version, allow_symlinks_outside=allow_symlinks_outside)
     scenes = reader.split_scene_names(split) if split else list(dict.fromkeys(scene or []))
     check_scene_names(reader, scenes)
     if split and len(scenes) < len(official_splits()[split]):
@@ -88,6 +96,7 @@ def run(
         overrides=tuple(overrides),
         checkpoint=str(Path(checkpoint).resolve()) if checkpoint else None,
         jobs=jobs,
+        allow_symlinks_outside=allow_symlinks_outside,
     )
     params = settings.checked_params(STAGES)  # a bad --set fails here, before anything is recorded
     if params["infer"]["backend"] == "oracle" and not reader.has_panoptic:
@@ -95,7 +104,7 @@ def run(
             f"{Path(data) / version}: no panoptic ground truth (panoptic.json), so the oracle backend cannot run "
             f"on {split or 'these scenes'}; use --backend model"
         )
-    check_checkpoint_fits(checkpoint, params)
+    check_checkpoint_option(checkpoint, params)
     digests = DigestCache()  # the raw inputs are hashed once, for the --only check and the run
     if only_stage is not None:
         check_only_inputs(work, settings, scenes, only_stage, digests)
@@ -104,7 +113,7 @@ def run(
     for note in notes:
         typer.echo(f"note: {note}", err=True)
     result = execute(work, settings, jobs=jobs, from_stage=from_stage, only_stage=only_stage, scenes=scenes,
-                     show_progress=not quiet, digests=digests)
+                     show_progress=show_bars(progress, quiet), digests=digests)
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)

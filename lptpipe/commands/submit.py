@@ -8,6 +8,8 @@ from typing import Annotated
 import typer
 
 from lptpipe.errors import ConfigError
+from lptpipe.paths import check_not_precious
+from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
 
 def submit(
@@ -31,6 +33,8 @@ def submit(
             "not for the challenge, which forbids future data.",
         ),
     ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
+    progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
 ) -> None:
     """Write <out>/panoptic/<split>/<lidar_token>_panoptic.npz for every keyframe of the split and
     <out>/<split>/submission.json, then validate the folder as the server and the devkit would.
@@ -41,16 +45,20 @@ def submit(
     A run whose labels read later scans (stitch.later_view_vote) is refused unless --allow-future-data:
     the challenge forbids future data in both of its lidar tracks.
     """
-    from lptpipe.data.nuscenes import NuScenesReader
+    import sys
+
+    from tqdm import tqdm
+
     from lptpipe.pipeline.run_config import load_settings
+    from lptpipe.submission.install import install_submission
     from lptpipe.submission.layout import check_task, parse_meta_overrides, submission_meta
     from lptpipe.submission.report import render_problems
     from lptpipe.workdir import (
         IncompleteRunError,
         describe_unfinished,
         future_data_problem,
+        iter_scene_labels,
         unfinished_scenes,
-        write_submission,
     )
 
     errors, flags = [], {}
@@ -67,7 +75,9 @@ def submit(
     if errors:
         raise ConfigError("; ".join(errors))
     settings = load_settings(work)
-    reader = NuScenesReader(settings.dataroot, settings.version)
+    check_not_precious(out, "--out", dataset_root=Path(settings.dataroot), work_dir=work,
+                       effect="a submission replaces its split's folders there whole")
+    reader = settings.reader()
     scenes = reader.whole_split_scene_names(split)
     not_run = [s for s in scenes if s not in settings.scenes]
     if not_run:
@@ -83,7 +93,12 @@ def submit(
         raise ConfigError(future + ", or pass --allow-future-data for offline use")
     if future:
         typer.echo(f"warning: {future}", err=True)
-    written, problems = write_submission(work, reader, scenes, out, split, task, flags)
+    # workdir.write_submission's labels, counted by a bar over the keyframes written.
+    labels = (pair for name in scenes for pair in iter_scene_labels(work, reader, name))
+    keyframes = sum(len(reader.scene(name).keyframes) for name in scenes)
+    with tqdm(labels, total=keyframes, desc=f"submit {split}", unit="keyframe", file=sys.stderr, leave=False,
+              dynamic_ncols=True, disable=not show_bars(progress, quiet)) as bar:
+        written, problems = install_submission(bar, reader, out, split, task, flags)
     if written.stale:
         typer.echo(
             f"removed {len(written.stale)} file(s) of an earlier submission that this one does not have", err=True

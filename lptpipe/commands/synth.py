@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import enum
+import sys
 import time
 from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
 
 class Version(enum.StrEnum):
@@ -75,6 +78,8 @@ def synth(
         int,
         typer.Option("--jobs", min=1, help="Scenes made at once (worker processes); the dataset is the same."),
     ] = 1,
+    quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
+    progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
 ) -> None:
     """Make a synthetic Panoptic nuScenes dataset that the official devkit loads and scores.
 
@@ -82,26 +87,32 @@ def synth(
 
     Writes the 13 nuScenes tables, lidarseg and panoptic labels, maps, keyframe scans and optional sweeps.
     """
-    from lptpipe.data.synth import make_dataset
+    from tqdm import tqdm
+
+    from lptpipe.data.synth import make_dataset, naming
 
     started = time.perf_counter()
+    total = len(naming.scene_names(version.value, scenes))
+    bar = tqdm(total=total, desc=f"synth {version.value}", unit="scene", file=sys.stderr, dynamic_ncols=True,
+               disable=not show_bars(progress, quiet))
 
     def report(name: str, stats: dict) -> None:
-        typer.echo(
-            f"{name}: {stats['keyframes']} keyframes, {stats['instances']} objects, "
-            f"{stats['points_mean']:.0f} points per keyframe"
-        )
+        bar.update(1)
+        if not quiet:  # above the bar, which tqdm.write redraws below the line
+            bar.write(f"{name}: {stats['keyframes']} keyframes, {stats['instances']} objects, "
+                      f"{stats['points_mean']:.0f} points per keyframe", file=sys.stdout)
 
-    root = make_dataset(
-        out,
-        version=version.value,
-        seed=seed,
-        scenes=scenes,
-        keyframes=keyframes,
-        traffic=traffic.value,
-        sweeps=sweeps,
-        overwrite=overwrite,
-        progress=report,
-        jobs=jobs,
-    )
+    with bar:
+        root = make_dataset(
+            out,
+            version=version.value,
+            seed=seed,
+            scenes=scenes,
+            keyframes=keyframes,
+            traffic=traffic.value,
+            sweeps=sweeps,
+            overwrite=overwrite,
+            progress=report,
+            jobs=jobs,
+        )
     typer.echo(f"wrote {version.value} to {root} in {time.perf_counter() - started:.1f} s")

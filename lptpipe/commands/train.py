@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from lptpipe.errors import ConfigError
+from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
 
 def train(
@@ -127,7 +128,8 @@ def train(
             "training.<field> (e.g. training.warmup_iters=50), project.<field> or accumulate.num_scans.",
         ),
     ] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
+    progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
     recipe: Annotated[
         str | None,
         typer.Option(
@@ -137,7 +139,8 @@ def train(
             "folder (01-first, 02-cycle2, ..., 12-round1-sibling1, 12-round1-mean, ...), each run from the model "
             "before it; --out/model.safetensors is the last one and --out/recipe.toml the recipe. The same command "
             "again resumes: a step with its model is kept, one with a checkpoint resumed. Takes --data, --version, "
-            "--split, --device, --threads, --workers, --checkpoint-every and --quiet; the recipe gives the rest.",
+            "--split, --device, --threads, --workers, --checkpoint-every, --quiet and --progress; the recipe gives "
+            "the rest.",
         ),
     ] = None,
 ) -> None:
@@ -173,7 +176,8 @@ def train(
             raise ConfigError(f"--recipe cannot be combined with {', '.join(refused)}: the recipe gives every run's "
                               "settings, and the same command again resumes it")
         common = TrainOptions(out=out, data=data, version=version, split=split, device=device, workers=workers,
-                              threads=threads, checkpoint_every=checkpoint_every, progress=not quiet)
+                              threads=threads, checkpoint_every=checkpoint_every,
+                              progress=show_bars(progress, quiet))
         run_recipe(load_recipe(recipe_path(recipe)), common, echo)
         return
 
@@ -195,6 +199,6 @@ def train(
         init_imagenet=init_imagenet,
         init_from=init_from,
         overrides=tuple(set_ or ()),
-        progress=not quiet,
+        progress=show_bars(progress, quiet),
     )
     train_in_folder(options, echo)

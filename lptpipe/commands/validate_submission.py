@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from lptpipe.data.tables import ALLOW_SYMLINKS_HELP
+
 _RESULTS_HELP = "The results folder (holds panoptic/<split>/ and <split>/submission.json)."
 _DATA_HELP = "nuScenes dataset root; its tables say which keyframes are expected."
 _VERSION_HELP = "Dataset version: v1.0-trainval, v1.0-mini or v1.0-test."
@@ -20,6 +22,9 @@ def validate_submission(
     version: Annotated[str, typer.Option("--version", help=_VERSION_HELP)] = "v1.0-trainval",
     split: Annotated[str, typer.Option("--split", help=_SPLIT_HELP)] = "val",
     task: Annotated[str | None, typer.Option("--task", help=_TASK_HELP)] = None,
+    allow_symlinks_outside: Annotated[
+        bool, typer.Option("--allow-symlinks-outside", help=ALLOW_SYMLINKS_HELP)
+    ] = False,
 ) -> None:
     """Check a Panoptic nuScenes submission and print every problem at once.
 
@@ -35,7 +40,7 @@ def validate_submission(
     from lptpipe.submission.validator import expected_keyframes
     from lptpipe.submission.validator import validate_submission as validate
 
-    reader = NuScenesReader(data, version)
+    reader = NuScenesReader(data, version, allow_symlinks_outside=allow_symlinks_outside)
     problems = validate(results, reader, split, task=task)
     if not problems:
         keyframes = expected_keyframes(reader, split)

@@ -4,7 +4,9 @@ It indexes the JSON tables once, keeps only what LiDAR panoptic tracking needs (
 records), and reads scans and labels lazily, one scan at a time. The LIDAR_TOP index of a version is
 cached beside the user's other caches, keyed by the tables' sizes and modification times, so the
 second opening of trainval takes well under a second instead of re-parsing sample_data.json.
-Every problem with the data is a DatasetError that names the file and what is wrong.
+Every problem with the data is a DatasetError that names the file and what is wrong: every field the reader
+uses is checked when the index is built (lptpipe/data/tables.py), so a malformed table is refused at opening,
+in one line naming the table, the record and the field, and never turns into a KeyError later.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 from lptpipe.atomic import atomic_write_text
 from lptpipe.config_files import official_splits
 from lptpipe.data.npz import MissingKeyError, read_npz_array
+from lptpipe.data.tables import ALLOW_SYMLINKS_OPTION, Table, check_chains
 from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.geometry.transforms import make_transform
 
@@ -33,29 +36,7 @@ POINT_COLUMNS = 5  # x, y, z, intensity, ring index
 POINT_BYTES = POINT_COLUMNS * 4
 VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
 REQUIRED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "category")
-INDEX_FORMAT = 1
-
-_FIELDS: dict[str, tuple[str, ...]] = {
-    "scene": ("token", "name", "first_sample_token", "last_sample_token", "nbr_samples"),
-    "sample": ("token", "timestamp", "scene_token", "prev", "next"),
-    "sample_data": (
-        "token",
-        "sample_token",
-        "ego_pose_token",
-        "calibrated_sensor_token",
-        "filename",
-        "timestamp",
-        "is_key_frame",
-        "prev",
-        "next",
-    ),
-    "ego_pose": ("token", "translation", "rotation"),
-    "calibrated_sensor": ("token", "sensor_token", "translation", "rotation"),
-    "sensor": ("token", "channel"),
-    "category": ("token", "name"),
-    "panoptic": ("token", "sample_data_token", "filename"),
-    "lidarseg": ("token", "sample_data_token", "filename"),
-}
+INDEX_FORMAT = 2  # 2: the tables checked field by field (tables.py); an index of format 1 may hold what 2 refuses
 
 
 @dataclass(frozen=True)
@@ -138,6 +119,8 @@ def scan_point_count(path: Path) -> int:
         size = os.path.getsize(path)
     except FileNotFoundError as e:
         raise DatasetError(path, "scan file not found") from e
+    except OSError as e:
+        raise DatasetError(path, f"cannot read scan ({e.strerror or e})") from e
     if size % POINT_BYTES != 0:
         raise DatasetError(path, f"size {size} bytes is not a multiple of {POINT_BYTES} (5 float32 columns per point)")
     if size == 0:
@@ -189,6 +172,8 @@ def read_lidarseg(path: Path, num_points: int) -> np.ndarray:
         labels = np.fromfile(path, dtype=np.uint8)
     except FileNotFoundError as e:
         raise DatasetError(path, "lidarseg label file not found") from e
+    except OSError as e:
+        raise DatasetError(path, f"cannot read lidarseg labels ({e.strerror or e})") from e
     if labels.shape[0] != num_points:
         raise DatasetError(path, f"{labels.shape[0]} labels for a scan of {num_points} points")
     return labels
@@ -198,51 +183,43 @@ def read_lidarseg(path: Path, num_points: int) -> np.ndarray:
 # Tables
 
 
-def _load_table(table_dir: Path, name: str) -> list[dict[str, Any]]:
-    path = table_dir / f"{name}.json"
-    try:
-        with open(path, "rb") as f:
-            records = json.load(f)
-    except FileNotFoundError as e:
-        raise DatasetError(path, "table missing") from e
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DatasetError(path, f"not valid JSON ({e})") from e
-    if not isinstance(records, list):
-        raise DatasetError(path, f"a table must be a JSON list of records, got {type(records).__name__}")
-    needed = _FIELDS.get(name, ("token",))
-    for i, rec in enumerate(records):
-        if not isinstance(rec, dict):
-            raise DatasetError(path, f"record {i} is not a JSON object")
-        missing = [k for k in needed if k not in rec]
-        if missing:
-            raise DatasetError(path, f"record {i} (token {rec.get('token', '?')}) lacks field(s) {', '.join(missing)}")
-    return records
+def _outside_link(root: Path, rel: Path) -> str:
+    """The first symbolic link on root/rel that leads out of the root, as 'the symbolic link <link> -> <target>'."""
+    inside = root.resolve()
+    for i in range(1, len(rel.parts) + 1):
+        p = root.joinpath(*rel.parts[:i])
+        try:
+            if p.is_symlink() and not p.resolve().is_relative_to(inside):
+                return f"the symbolic link {p} -> {os.readlink(p)}"
+        except (OSError, RuntimeError):
+            break
+    return "a symbolic link"
 
 
-def _by_token(records: list[dict[str, Any]], path: Path) -> dict[str, dict[str, Any]]:
-    out: dict[str, dict[str, Any]] = {}
-    for rec in records:
-        tok = rec["token"]
-        if tok in out:
-            raise DatasetError(path, f"token {tok} appears twice")
-        out[tok] = rec
-    return out
-
-
-def _safe_join(root: Path, relative: str, table: Path, token: str) -> Path:
-    """root/relative, refusing absolute paths and any path that leads outside the dataset root."""
-    if not isinstance(relative, str) or not relative:
-        raise DatasetError(table, f"record {token} has an empty file name")
+def _safe_join(root: Path, relative: str, table: Table, rec: dict[str, Any], real_root: Path | None) -> Path:
+    """root/relative, refusing an absolute path or '..', and a path that a symbolic link takes out of the dataset
+    root (real_root: root.resolve(); None allows that): a table must not make lptpipe read arbitrary files."""
     rel = Path(relative)
     if rel.is_absolute() or ".." in rel.parts:
-        raise DatasetError(table, f"record {token}: file name {relative!r} leads outside the dataset root; refused")
+        raise table.error(rec, f"file name {relative!r} leads outside the dataset root (an absolute path or '..'); "
+                               f"refused: a table may only name files inside the root, whatever "
+                               f"{ALLOW_SYMLINKS_OPTION} says")
     full = root / rel
+    if real_root is None:
+        return full
     try:
-        full.resolve().relative_to(root.resolve())
-    except ValueError as e:
-        raise DatasetError(
-            table, f"record {token}: file name {relative!r} resolves outside the dataset root; refused"
-        ) from e
+        resolved = full.resolve()
+        inside = resolved.is_relative_to(real_root)
+    except (OSError, RuntimeError) as e:  # RuntimeError: a symbolic link loop (Python < 3.13)
+        raise table.error(rec, f"file name {relative!r} cannot be resolved ({e})") from None
+    if not inside:
+        raise table.error(
+            rec,
+            f"file name {relative!r} resolves outside the dataset root, to {resolved}, through "
+            f"{_outside_link(root, rel)}; refused: paths must stay inside the root so that a table cannot make "
+            f"lptpipe read arbitrary files. "
+            f"If the link is yours (part of the dataset kept on another disk), pass {ALLOW_SYMLINKS_OPTION}",
+        )
     return full
 
 
@@ -254,165 +231,153 @@ def _cache_root() -> Path:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "lptpipe"
 
 
-def _tables_key(table_dir: Path) -> str:
+def _tables_key(table_dir: Path, allow_outside: bool = False) -> str:
     h = hashlib.sha256()
-    h.update(f"{INDEX_FORMAT}:{table_dir.resolve()}".encode())
+    # The symlink allowance is part of the key: an index built with it must not serve a reader without it.
+    h.update(f"{INDEX_FORMAT}:{table_dir.resolve()}:{'outside' if allow_outside else 'inside'}".encode())
     for p in sorted(table_dir.glob("*.json")):
         st = p.stat()
         h.update(f"{p.name}:{st.st_size}:{st.st_mtime_ns}".encode())
     return h.hexdigest()[:24]
 
 
-def _build_index(dataroot: Path, version: str) -> dict[str, Any]:
-    """Parse the tables and keep the LIDAR_TOP chain of every scene, with resolved poses and file names."""
+def _build_index(dataroot: Path, version: str, allow_outside: bool = False) -> dict[str, Any]:
+    """Parse and check the tables and keep the LIDAR_TOP chain of every scene, with resolved poses and file names.
+
+    Every field used is checked here, once (lptpipe/data/tables.py FIELDS): of every record of scene, sample,
+    calibrated_sensor, sensor, category, panoptic and lidarseg, and of the LIDAR_TOP records of sample_data and
+    the ego poses they name (the other sensors' records, most of these two tables, are checked for a unique token
+    and, in sample_data, the calibrated_sensor that tells their sensor). Every token used must name a record, and
+    the prev/next chains of the samples and of the LIDAR_TOP records must be unbroken lines."""
     table_dir = dataroot / version
     if not table_dir.is_dir():
         raise DatasetError(table_dir, f"table folder of version {version} not found under the dataset root")
-    tables = {name: _load_table(table_dir, name) for name in REQUIRED_TABLES}
-    paths = {name: table_dir / f"{name}.json" for name in (*REQUIRED_TABLES, "panoptic", "lidarseg")}
-    optional = {}
-    for name in ("panoptic", "lidarseg"):
-        if paths[name].exists():
-            optional[name] = _load_table(table_dir, name)
+    t = {name: Table.load(table_dir, name) for name in REQUIRED_TABLES}
+    optional = {name: Table.load(table_dir, name) for name in ("panoptic", "lidarseg")
+                if (table_dir / f"{name}.json").exists()}
+    for table in (*(t[name] for name in ("scene", "sample", "calibrated_sensor", "sensor", "category")),
+                  *optional.values()):
+        table.check()
+    scenes, samples, sample_data, calib = t["scene"], t["sample"], t["sample_data"], t["calibrated_sensor"]
+    real_root = None if allow_outside else dataroot.resolve()
 
-    sensors = _by_token(tables["sensor"], paths["sensor"])
-    calib = _by_token(tables["calibrated_sensor"], paths["calibrated_sensor"])
-    poses = _by_token(tables["ego_pose"], paths["ego_pose"])
-    samples = _by_token(tables["sample"], paths["sample"])
-    scenes = tables["scene"]
-    scene_tokens = {s["token"] for s in scenes}
-
-    for cs in calib.values():
-        if cs["sensor_token"] not in sensors:
-            raise DatasetError(
-                paths["calibrated_sensor"],
-                f"record {cs['token']} points to sensor {cs['sensor_token']} that is not in sensor.json",
-            )
-    lidar_calib = {tok for tok, cs in calib.items() if sensors[cs["sensor_token"]]["channel"] == LIDAR_CHANNEL}
+    lidar_calib = set()
+    for cs in calib.records:
+        if calib.follow(cs, "sensor_token", t["sensor"])["channel"] == LIDAR_CHANNEL:
+            lidar_calib.add(cs["token"])
     if not lidar_calib:
-        raise DatasetError(paths["sensor"], f"no {LIDAR_CHANNEL} sensor with a calibrated_sensor record: "
+        raise DatasetError(t["sensor"].path, f"no {LIDAR_CHANNEL} sensor with a calibrated_sensor record: "
                            "nothing to read")
 
+    sample_data.check(only=("calibrated_sensor_token",))
     lidar: dict[str, dict[str, Any]] = {}
-    sd_path = paths["sample_data"]
-    for sd in tables["sample_data"]:
+    for sd in sample_data.records:  # most of trainval's 2.6 million records are other sensors': kept lean
         cs_tok = sd["calibrated_sensor_token"]
-        if cs_tok not in calib:
-            raise DatasetError(
-                sd_path,
-                f"record {sd['token']} points to calibrated_sensor {cs_tok} that is not in calibrated_sensor.json",
-            )
-        if cs_tok not in lidar_calib:
-            continue
-        if sd["ego_pose_token"] not in poses:
-            raise DatasetError(
-                sd_path, f"record {sd['token']} points to ego_pose {sd['ego_pose_token']} that is not in ego_pose.json"
-            )
-        if sd["sample_token"] not in samples:
-            raise DatasetError(
-                sd_path, f"record {sd['token']} points to sample {sd['sample_token']} that is not in sample.json"
-            )
-        _safe_join(dataroot, sd["filename"], sd_path, sd["token"])
-        lidar[sd["token"]] = sd
+        if cs_tok in lidar_calib:
+            lidar[sd["token"]] = sd
+        elif cs_tok not in calib.by_token:
+            sample_data.follow(sd, "calibrated_sensor_token", calib)  # the DatasetError of a token naming nothing
+    sample_data.check(lidar.values())
+    poses = {}
+    for sd in lidar.values():
+        sample_data.follow(sd, "sample_token", samples)
+        pose = sample_data.follow(sd, "ego_pose_token", t["ego_pose"])
+        poses[pose["token"]] = pose
+        _safe_join(dataroot, sd["filename"], sample_data, sd, real_root)
+    t["ego_pose"].check(poses.values())
+    check_chains(sample_data, lidar, f"a {LIDAR_CHANNEL} record")
+    check_chains(samples, samples.by_token, "a record")
 
-    labels: dict[str, dict[str, str]] = {"panoptic": {}, "lidarseg": {}}
-    for name, records in optional.items():
-        for rec in records:
-            sd_tok = rec["sample_data_token"]
-            if sd_tok not in lidar:
-                raise DatasetError(
-                    paths[name], f"record {rec['token']} points to sample_data {sd_tok} that is not a LIDAR_TOP record"
-                )
-            _safe_join(dataroot, rec["filename"], paths[name], rec["token"])
-            labels[name][sd_tok] = rec["filename"]
+    labels: dict[str, dict[str, dict[str, Any]]] = {"panoptic": {}, "lidarseg": {}}  # label record by scan token
+    for name, table in optional.items():
+        for rec in table.records:
+            sd_tok = table.follow(rec, "sample_data_token", lidar, f"a {LIDAR_CHANNEL} record")["token"]
+            if sd_tok in labels[name]:
+                raise table.error(rec, f"sample_data {sd_tok} has a second {name} record (the first is "
+                                       f"{labels[name][sd_tok]['token']})")
+            _safe_join(dataroot, rec["filename"], table, rec, real_root)
+            labels[name][sd_tok] = rec
+
+    def label_file(name: str, sd: dict[str, Any]) -> str | None:
+        rec = labels[name].get(sd["token"])
+        return rec["filename"] if rec is not None else None
 
     keyframe_of_sample: dict[str, str] = {}
     for sd in lidar.values():
         if sd["is_key_frame"]:
             if sd["sample_token"] in keyframe_of_sample:
-                raise DatasetError(sd_path, f"sample {sd['sample_token']} has two LIDAR_TOP keyframes")
+                raise sample_data.error(sd, f"sample {sd['sample_token']} has two {LIDAR_CHANNEL} keyframes, "
+                                            f"{keyframe_of_sample[sd['sample_token']]} and this one")
             keyframe_of_sample[sd["sample_token"]] = sd["token"]
 
     def scan_entry(sd: dict[str, Any]) -> dict[str, Any]:
-        cs = calib[sd["calibrated_sensor_token"]]
+        cs = calib.by_token[sd["calibrated_sensor_token"]]
         ep = poses[sd["ego_pose_token"]]
         return {
             "token": sd["token"],
             "sample_token": sd["sample_token"],
-            "timestamp": int(sd["timestamp"]),
-            "is_key_frame": bool(sd["is_key_frame"]),
+            "timestamp": sd["timestamp"],
+            "is_key_frame": sd["is_key_frame"],
             "filename": sd["filename"],
             "cs_t": list(cs["translation"]),
             "cs_q": list(cs["rotation"]),
             "ep_t": list(ep["translation"]),
             "ep_q": list(ep["rotation"]),
-            "panoptic": labels["panoptic"].get(sd["token"]),
-            "lidarseg": labels["lidarseg"].get(sd["token"]),
+            "panoptic": label_file("panoptic", sd),
+            "lidarseg": label_file("lidarseg", sd),
         }
 
+    for smp in samples.records:
+        samples.follow(smp, "scene_token", scenes)
     scene_index: dict[str, Any] = {}
-    sample_path = paths["sample"]
-    for sc in scenes:
+    on_a_scene: set[str] = set()
+    for sc in scenes.records:
         name = sc["name"]
         if name in scene_index:
-            raise DatasetError(paths["scene"], f"scene name {name} appears twice")
+            raise scenes.error(sc, f"scene name {name} appears twice")
+        last = scenes.follow(sc, "last_sample_token", samples)["token"]
+        smp = scenes.follow(sc, "first_sample_token", samples)
         keyframes: list[str] = []
-        tok = sc["first_sample_token"]
-        seen: set[str] = set()
-        while tok:
-            if tok not in samples:
-                raise DatasetError(sample_path, f"scene {name}: sample {tok} is not in sample.json")
-            if tok in seen:
-                raise DatasetError(sample_path, f"scene {name}: the sample chain loops at {tok}")
-            seen.add(tok)
-            smp = samples[tok]
+        while True:  # check_chains has made sure that following next ends
+            tok = smp["token"]
             if smp["scene_token"] != sc["token"]:
-                raise DatasetError(sample_path, f"scene {name}: sample {tok} belongs to scene {smp['scene_token']}")
+                raise samples.error(smp, f"on the sample chain of scene {name}, but its scene_token is "
+                                         f"{smp['scene_token']}")
             if tok not in keyframe_of_sample:
-                raise DatasetError(
-                    sd_path, f"scene {name}: keyframe {len(keyframes)} (sample {tok}) has no LIDAR_TOP keyframe record"
-                )
+                raise DatasetError(sample_data.path, f"scene {name}: keyframe {len(keyframes)} (sample {tok}) has "
+                                                     f"no {LIDAR_CHANNEL} keyframe record")
             keyframes.append(keyframe_of_sample[tok])
-            if tok == sc["last_sample_token"]:
+            on_a_scene.add(tok)
+            if tok == last:
                 break
-            tok = smp["next"]
-        else:
-            raise DatasetError(
-                sample_path, f"scene {name}: the sample chain ends before last_sample_token {sc['last_sample_token']}"
-            )
+            smp = samples.follow(smp, "next", samples)
+            if smp is None:
+                raise DatasetError(samples.path, f"scene {name}: the sample chain from first_sample_token ends "
+                                                 f"before last_sample_token {last}")
         # Sweeps: follow the sensor chain backwards from each keyframe to the previous keyframe.
         sweeps: list[list[dict[str, Any]]] = []
         for kf in keyframes:
             before: list[dict[str, Any]] = []
-            prev = lidar[kf]["prev"]
-            while prev:
-                if prev not in lidar:
-                    raise DatasetError(
-                        sd_path, f"scene {name}: record {kf} has prev {prev} that is not a LIDAR_TOP record"
-                    )
-                rec = lidar[prev]
-                if rec["is_key_frame"]:
-                    break
+            rec = lidar[kf]
+            while (rec := lidar.get(rec["prev"])) is not None and not rec["is_key_frame"]:
                 before.append(scan_entry(rec))
-                prev = rec["prev"]
             sweeps.append(before[::-1])
         scene_index[name] = {
             "token": sc["token"],
             "keyframes": [scan_entry(lidar[k]) for k in keyframes],
             "sweeps": sweeps,
         }
-    for smp in samples.values():
-        if smp["scene_token"] not in scene_tokens:
-            raise DatasetError(
-                sample_path, f"sample {smp['token']} points to scene {smp['scene_token']} that is not in scene.json"
-            )
+    if len(on_a_scene) < len(samples.records):
+        smp = next(s for s in samples.records if s["token"] not in on_a_scene)
+        raise samples.error(smp, f"is on no scene's chain (scene {smp['scene_token']} runs from its "
+                                 f"first_sample_token to its last_sample_token without it)")
 
     return {
         "format": INDEX_FORMAT,
         "version": version,
         "has_panoptic": "panoptic" in optional,
         "has_lidarseg": "lidarseg" in optional,
-        "categories": [{"name": c["name"], "index": c.get("index")} for c in tables["category"]],
+        "categories": [{"name": c["name"], "index": c.get("index")} for c in t["category"].records],
         "scenes": scene_index,
     }
 
@@ -431,9 +396,13 @@ class NuScenesReader:
     index_builds: ClassVar[int] = 0
     index_cache_loads: ClassVar[int] = 0
 
-    def __init__(self, dataroot: str | Path, version: str, *, use_cache: bool = True) -> None:
+    def __init__(self, dataroot: str | Path, version: str, *, use_cache: bool = True,
+                 allow_symlinks_outside: bool = False) -> None:
+        """allow_symlinks_outside: accept file names that a symbolic link inside the root takes out of it (a
+        samples/ folder kept on another disk); an absolute file name or one with '..' is refused all the same."""
         self.dataroot = Path(dataroot)
         self.version = version
+        self.allow_symlinks_outside = allow_symlinks_outside
         if not self.dataroot.is_dir():
             raise DatasetError(self.dataroot, "is a file, not a dataset root" if self.dataroot.exists()
                                else "dataset root not found")
@@ -446,17 +415,18 @@ class NuScenesReader:
 
     def _load_index(self, use_cache: bool) -> dict[str, Any]:
         table_dir = self.dataroot / self.version
-        cache_file = _cache_root() / f"index-{_tables_key(table_dir)}.json"
+        cache_file = _cache_root() / f"index-{_tables_key(table_dir, self.allow_symlinks_outside)}.json"
         if use_cache and cache_file.exists():
             try:
                 with open(cache_file) as f:
                     index = json.load(f)
-                if index.get("format") == INDEX_FORMAT and index.get("version") == self.version:
+                if (isinstance(index, dict) and index.get("format") == INDEX_FORMAT
+                        and index.get("version") == self.version):
                     NuScenesReader.index_cache_loads += 1
                     return index
             except (OSError, json.JSONDecodeError):
                 log.warning("%s: unreadable index cache, rebuilding it", cache_file)
-        index = _build_index(self.dataroot, self.version)
+        index = _build_index(self.dataroot, self.version, self.allow_symlinks_outside)
         NuScenesReader.index_builds += 1
         if use_cache:
             try:
@@ -531,17 +501,6 @@ class NuScenesReader:
         for name in names if names is not None else self.scene_names:
             yield self.scene(name)
 
-    def _pose(self, e: dict[str, Any], prefix: str, table: str) -> np.ndarray:
-        """The 4 x 4 transform of a scan's record in `table`, or a DatasetError naming the table and the scan."""
-        try:
-            return make_transform(e[f"{prefix}_t"], e[f"{prefix}_q"])
-        except (ValueError, TypeError) as err:
-            raise DatasetError(
-                self.dataroot / self.version / table,
-                f"the record of sample_data {e['token']} has no usable pose (translation {e[f'{prefix}_t']!r}, "
-                f"rotation {e[f'{prefix}_q']!r}: {err})",
-            ) from None
-
     def _scan(self, e: dict[str, Any]) -> Scan:
         root = self.dataroot
         return Scan(
@@ -550,8 +509,9 @@ class NuScenesReader:
             timestamp=e["timestamp"],
             is_key_frame=e["is_key_frame"],
             path=root / e["filename"],
-            sensor_to_ego=self._pose(e, "cs", "calibrated_sensor.json"),
-            ego_to_global=self._pose(e, "ep", "ego_pose.json"),
+            # The poses were checked when the index was built: make_transform takes every one the tables pass.
+            sensor_to_ego=make_transform(e["cs_t"], e["cs_q"]),
+            ego_to_global=make_transform(e["ep_t"], e["ep_q"]),
             panoptic_path=root / e["panoptic"] if e["panoptic"] else None,
             lidarseg_path=root / e["lidarseg"] if e["lidarseg"] else None,
         )

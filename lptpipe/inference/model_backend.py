@@ -25,12 +25,13 @@ import lptpipe
 from lptpipe.device import parse_torch_device, usable_device
 from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
-from lptpipe.model.checkpoint import load_checkpoint, read_checkpoint_config, read_checkpoint_metadata
+from lptpipe.model.checkpoint import check_checkpoint, load_checkpoint, read_checkpoint_metadata
 from lptpipe.model.efficientlpt import EfficientLPT, PanopticPrediction
 from lptpipe.model.flip_inference import flip_range_image
 from lptpipe.model.mask_redraw import input_ranges
 from lptpipe.model.preprocess import panoptic_to_native, prepare_image
 from lptpipe.panoptic_image import PanopticImage
+from lptpipe.paths import path_kind
 
 # The PanopticFusion constants a run may replace: they hold no weights, so no retraining is needed.
 FUSION_SETTINGS = ("score_thresh", "overlap_thresh", "mask_thresh", "min_stuff_area")
@@ -49,23 +50,39 @@ def resolve_checkpoint(path: str | Path | None) -> Path:
             )
         return DEFAULT_CHECKPOINT
     resolved = Path(path).expanduser()
-    if resolved.is_dir():
-        raise ConfigError(f"{resolved}: is a folder, not a model checkpoint (--checkpoint takes a .safetensors file; "
-                          "a training run's is <run>/model.safetensors)")
-    if not resolved.is_file():
+    kind = path_kind(resolved)
+    if kind == "folder":
+        raise ConfigError(f"{resolved}: is a folder, not a model checkpoint file (--checkpoint takes a .safetensors "
+                          "file; a training run's is <run>/model.safetensors)")
+    if kind == "missing":
         raise ConfigError(f"{resolved}: model checkpoint not found (--checkpoint)")
+    if kind != "file":  # never opened: a FIFO would block the command until something writes into it
+        raise ConfigError(f"{resolved}: is a {kind}, not a model checkpoint file (--checkpoint takes a .safetensors "
+                          "file)")
     return resolved.resolve()
 
 
+def check_checkpoint_option(path: str | Path | None, params: Mapping[str, Mapping[str, Any]]) -> Path | None:
+    """check_checkpoint_fits for a command line's --checkpoint, which is refused (ConfigError) where the run's
+    backend reads no checkpoint: a --checkpoint that silently does nothing would let a user believe their model
+    made the labels."""
+    backend = params["infer"]["backend"]
+    if path is not None and backend != "model":
+        raise ConfigError(f"--checkpoint {path}: infer.backend is {backend!r}, which reads no checkpoint; drop "
+                          "--checkpoint, or run with --backend model")
+    return check_checkpoint_fits(path, params)
+
+
 def check_checkpoint_fits(path: str | Path | None, params: Mapping[str, Mapping[str, Any]]) -> Path | None:
-    """For the model backend, the checkpoint resolve_checkpoint gives, checked to be a readable lptpipe checkpoint
-    whose training projected scans as the run's [project] parameters do (ConfigError otherwise): a network fed range
-    images of another size or field of view labels them without complaint, and badly. None for the oracle, which
-    reads no checkpoint."""
+    """For the model backend, the checkpoint resolve_checkpoint gives, checked whole (lptpipe.model.checkpoint.
+    check_checkpoint: every tensor's name, shape and dtype, every value finite) and checked to come from a training
+    that projected scans as the run's [project] parameters do (ConfigError otherwise): a network fed range images
+    of another size or field of view labels them without complaint, and badly. None for the oracle, which reads no
+    checkpoint."""
     if params["infer"]["backend"] != "model":
         return None
     checkpoint = resolve_checkpoint(path)
-    read_checkpoint_config(checkpoint)
+    check_checkpoint(checkpoint)
     metadata = read_checkpoint_metadata(checkpoint)
     trained, run = {}, {}
     for key, section, names in (("projection", "project", None), ("data", "accumulate", ("num_scans",))):

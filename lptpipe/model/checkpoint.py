@@ -3,7 +3,9 @@
 Nothing is ever unpickled: safetensors holds raw tensors and a JSON header, and a file that is not one (a torch
 pickle, say) is refused before any of it is interpreted. A checkpoint is self-describing: load_checkpoint builds
 the network from the stored config and normalisation and then fills in the weights, checking that every tensor
-is there with the right shape.
+is there with the right shape and dtype and holds no NaN or inf. check_checkpoint makes the same checks without
+building the weights (the expected tensors come from a network built on the meta device, the stored ones from the
+file's header, and the values are read one tensor at a time), for commands that check before any work starts.
 
 Metadata keys: "format" (FORMAT), "format_version" (FORMAT_VERSION), "config" (ModelConfig.to_dict as JSON),
 "normalisation" (Normalisation.to_dict as JSON), plus whatever string pairs the caller adds (the trainer's
@@ -17,9 +19,11 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
+from torch.overrides import TorchFunctionMode
 
 from lptpipe.atomic import atomic_write
 from lptpipe.config_files import dotted_items
@@ -27,11 +31,20 @@ from lptpipe.errors import ConfigError
 from lptpipe.model.config import ModelConfig
 from lptpipe.model.efficientlpt import EfficientLPT, build_efficientlpt
 from lptpipe.model.normalisation import Normalisation
+from lptpipe.paths import path_kind
 
 FORMAT = "lptpipe-efficientlpt"
 FORMAT_VERSION = "1"
 RESERVED_KEYS = ("format", "format_version", "config", "normalisation")
 _LISTED = 8  # names shown per kind of mismatch; the rest are counted
+# safetensors' header dtypes (those torch has) as torch dtypes; another is named as the header names it.
+_HEADER_DTYPES = {
+    "F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
+    "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
+    "BOOL": torch.bool,
+}
+# What a tensor must be: its shape and dtype (a torch dtype, or the header's name of one torch lacks).
+TensorSpec = tuple[tuple[int, ...], torch.dtype | str]
 
 
 def save_checkpoint(path: str | Path, model: EfficientLPT, *, metadata: Mapping[str, str] | None = None) -> None:
@@ -72,8 +85,11 @@ def _umask() -> int:
 
 
 def _open_metadata(path: Path) -> dict[str, str]:
-    if not path.is_file():
+    kind = path_kind(path)
+    if kind == "missing":
         raise ConfigError(f"{path}: checkpoint file not found")
+    if kind != "file":  # a FIFO is never opened: reading one would wait for a writer forever
+        raise ConfigError(f"{path}: is a {kind}, not a checkpoint file")
     try:
         with safe_open(str(path), framework="pt") as f:
             metadata = f.metadata()
@@ -162,24 +178,121 @@ def _listing(names: list[str]) -> str:
     return shown + (f" and {len(names) - _LISTED} more" if len(names) > _LISTED else "")
 
 
-def _check_tensors(path: Path, model: EfficientLPT) -> None:
-    expected = {name: tuple(t.shape) for name, t in model.state_dict().items()}
+def _shape(shape: tuple[int, ...]) -> str:
+    return "(" + ", ".join(str(n) for n in shape) + ")"
+
+
+def _dtype(dtype: torch.dtype | str) -> str:
+    return str(dtype).removeprefix("torch.")
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
+class _SkipFillsOnMeta(TorchFunctionMode):
+    """In-place initialisers do nothing to meta tensors: they change no shape or dtype, and running them there goes
+    through torch's Python reference kernels, whose first use imports torch._dynamo (seconds, on every command)."""
+
+    FILLS = frozenset({
+        "normal_", "uniform_", "trunc_normal_", "kaiming_uniform_", "kaiming_normal_", "xavier_uniform_",
+        "xavier_normal_", "constant_", "zeros_", "ones_", "fill_", "zero_", "copy_",
+    })
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        target = args[0] if args else kwargs.get("tensor")
+        if getattr(func, "__name__", "") in self.FILLS and isinstance(target, torch.Tensor) and target.is_meta:
+            return target
+        return func(*args, **kwargs)
+
+
+def expected_tensors(config: ModelConfig, normalisation: Normalisation) -> dict[str, TensorSpec]:
+    """Name -> (shape, dtype) of every tensor of the network `config` describes, from a network built on the meta
+    device: no weight is allocated (B5's 79 M parameters take well under a second)."""
+    with torch.random.fork_rng(devices=[]), torch.device("meta"), _SkipFillsOnMeta():
+        model = build_efficientlpt(config, normalisation)
+    return {name: (tuple(t.shape), t.dtype) for name, t in model.state_dict().items()}
+
+
+def stored_tensors(path: str | Path) -> dict[str, TensorSpec]:
+    """Name -> (shape, dtype) of every tensor of a safetensors file, from its header (no tensor is read)."""
     with safe_open(str(path), framework="pt") as f:
-        stored = {name: tuple(f.get_slice(name).get_shape()) for name in f.keys()}
+        slices = {name: f.get_slice(name) for name in f.keys()}
+        return {
+            name: (tuple(s.get_shape()), _HEADER_DTYPES.get(s.get_dtype(), s.get_dtype())) for name, s in slices.items()
+        }
+
+
+def fit_problems(config_name: str, expected: Mapping[str, TensorSpec], stored: Mapping[str, TensorSpec]) -> list[str]:
+    """What keeps the stored tensors from filling the expected ones, one phrase per kind of problem (empty: they
+    fit): missing and unexpected names, then each tensor of another shape or dtype."""
+    given = f"the configuration {config_name!r}"
     missing = sorted(set(expected) - set(stored))
     unexpected = sorted(set(stored) - set(expected))
-    misshaped = sorted(n for n in set(expected) & set(stored) if expected[n] != stored[n])
     problems = []
     if missing:
-        problems.append(f"{len(missing)} tensor(s) missing: {_listing(missing)}")
+        problems.append(f"missing {_count(len(missing), 'tensor')} that {given} has: {_listing(missing)}")
     if unexpected:
-        problems.append(f"{len(unexpected)} unexpected tensor(s): {_listing(unexpected)}")
-    if misshaped:
-        shapes = [f"{n} {list(stored[n])} (model {list(expected[n])})" for n in misshaped]
-        problems.append(f"{len(misshaped)} tensor(s) of the wrong shape: {_listing(shapes)}")
+        problems.append(f"{_count(len(unexpected), 'unexpected tensor')}, which {given} does not have: "
+                        f"{_listing(unexpected)}")
+    mismatched = []
+    for name in sorted(set(expected) & set(stored)):
+        (shape, dtype), (stored_shape, stored_dtype) = expected[name], stored[name]
+        if stored_shape != shape:
+            mismatched.append(f"tensor {name!r} has shape {_shape(stored_shape)}, {given} gives {_shape(shape)}")
+        elif stored_dtype != dtype:
+            mismatched.append(f"tensor {name!r} is {_dtype(stored_dtype)}, {given} gives {_dtype(dtype)}")
+    problems += mismatched[:_LISTED]
+    if len(mismatched) > _LISTED:
+        problems.append(f"and {_count(len(mismatched) - _LISTED, 'more tensor')} of another shape or dtype")
+    return problems
+
+
+def nonfinite_problem(name: str, tensor: torch.Tensor) -> str | None:
+    """"tensor 'x' holds NaN (3 values)" (and / or inf) where a floating tensor holds any; None otherwise."""
+    if not tensor.is_floating_point():
+        return None
+    # numpy's isfinite, several times faster here than torch's per-tensor ops; numpy has no bfloat16.
+    values = (tensor.float() if tensor.dtype == torch.bfloat16 else tensor).numpy()
+    if np.isfinite(values).all():
+        return None
+    nan, inf = int(np.isnan(values).sum()), int(np.isinf(values).sum())
+    held = [f"{kind} ({_count(n, 'value')})" for kind, n in (("NaN", nan), ("inf", inf)) if n]
+    return f"tensor {name!r} holds " + " and ".join(held)
+
+
+def _raise_nonfinite(path: Path, problems: list[str]) -> None:
     if problems:
-        raise ConfigError(f"{path}: the weights do not fit the network its config describes ({model.config.name}): "
-                          + "; ".join(problems))
+        more = len(problems) - _LISTED
+        shown = problems[:_LISTED] + ([f"and {_count(more, 'more tensor')} with NaN or inf"] if more > 0 else [])
+        raise ConfigError(f"{path}: " + "; ".join(shown))
+
+
+def check_checkpoint(path: str | Path) -> tuple[ModelConfig, Normalisation]:
+    """The config and normalisation of a checkpoint, checked as load_checkpoint checks it, without building its
+    weights: every tensor's name, shape and dtype against the network its config describes, and every value
+    finite (read one tensor at a time, so memory holds one tensor). ConfigError naming the file and the problem."""
+    path = Path(path)
+    config, normalisation = read_checkpoint_config(path)
+    try:
+        stored = stored_tensors(path)
+    except (SafetensorError, OSError, ValueError) as e:
+        raise ConfigError(f"{path}: unreadable tensors ({e})") from None
+    problems = fit_problems(config.name, expected_tensors(config, normalisation), stored)
+    if problems:
+        raise ConfigError(f"{path}: " + "; ".join(problems))
+    nonfinite = []
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            for name in sorted(f.keys()):
+                problem = nonfinite_problem(name, f.get_tensor(name))
+                if problem:
+                    nonfinite.append(problem)
+    except (SafetensorError, OSError, ValueError) as e:
+        raise ConfigError(f"{path}: unreadable tensors ({e})") from None
+    _raise_nonfinite(path, nonfinite)
+    return config, normalisation
 
 
 def load_checkpoint(
@@ -191,6 +304,7 @@ def load_checkpoint(
 ) -> EfficientLPT:
     """The network a checkpoint describes, with its weights, on `device`, in eval mode.
 
+    Every tensor must have the name, shape and dtype the network has, and hold no NaN or inf (ConfigError naming it).
     expected_config: when given, the stored config must equal it (ConfigError listing the differing fields).
     retune: the stored config may also differ from expected_config in RETUNABLE_FIELDS; the network is then built
     with expected_config and the checkpoint's weights.
@@ -206,16 +320,14 @@ def load_checkpoint(
         config = expected_config
     with torch.random.fork_rng(devices=[]):
         model = build_efficientlpt(config, normalisation)
-    _check_tensors(path, model)
+    expected = {name: (tuple(t.shape), t.dtype) for name, t in model.state_dict().items()}
     try:
+        problems = fit_problems(config.name, expected, stored_tensors(path))
+        if problems:
+            raise ConfigError(f"{path}: " + "; ".join(problems))
         tensors = load_file(str(path), device="cpu")
     except (SafetensorError, OSError, ValueError) as e:
         raise ConfigError(f"{path}: unreadable tensors ({e})") from None
-    wrong_kind = sorted(
-        name for name, t in model.state_dict().items() if t.is_floating_point() != tensors[name].is_floating_point()
-    )
-    if wrong_kind:
-        raise ConfigError(f"{path}: tensor(s) with a float / integer type where the network has the other: "
-                          f"{_listing(wrong_kind)}")
+    _raise_nonfinite(path, [p for name in sorted(tensors) if (p := nonfinite_problem(name, tensors[name]))])
     model.load_state_dict(tensors, strict=True)
     return model.to(device).eval()

@@ -1,9 +1,13 @@
 """The per-scene manifest, <work>/<scene>/manifest.json: what each stage last did for that scene.
 
-A stage's entry has one of three statuses:
+A stage's entry has one of four statuses:
   running  the stage started and has not finished (a run killed mid-stage leaves this): not done;
-  done     its output file was renamed into place for `fingerprint`;
-  failed   it raised, or could not be planned; `error` and `traceback` say why.
+  done     its output file was renamed into place for `fingerprint`, with the sha256 of its bytes in
+           `output_sha256` (None in manifests written before lptpipe recorded it: done, but unverified);
+  failed   it raised, or could not be planned; `error` and `traceback` say why;
+  damaged  it was done, but its output's bytes no longer have the recorded sha256 (found by a run about to
+           read it, `lptpipe status --verify`, submit or eval); `error` says what was found. The next run
+           redoes it and every stage after it.
 A stage that never ran has no entry. "Stale" is not stored: it is a done entry whose fingerprint
 differs from the one the current stages, parameters and inputs give (see status.py).
 The file is rewritten whole through a temporary file and os.replace, so it is never half written.
@@ -12,6 +16,7 @@ The file is rewritten whole through a temporary file and os.replace, so it is ne
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +31,10 @@ MANIFEST_FORMAT = 1
 STATUS_RUNNING = "running"
 STATUS_DONE = "done"
 STATUS_FAILED = "failed"
-STATUSES = (STATUS_RUNNING, STATUS_DONE, STATUS_FAILED)
+STATUS_DAMAGED = "damaged"
+STATUSES = (STATUS_RUNNING, STATUS_DONE, STATUS_FAILED, STATUS_DAMAGED)
+
+SHA256_HEX = re.compile(r"^[0-9a-f]{64}$")
 
 
 @dataclass
@@ -45,6 +53,7 @@ class StageRecord:
     error: str | None = None
     traceback: str | None = None
     notes: list[str] = field(default_factory=list)
+    output_sha256: str | None = None  # of the output file's bytes, when done; None: written before it was recorded
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -62,6 +71,9 @@ class StageRecord:
         # The fields that name and check its output file: a garbled value must not reach a path or a comparison.
         if not isinstance(record.output, str) or not (record.rows is None or type(record.rows) is int):
             raise WorkFileError(path, f"entry of stage {stage!r} has a malformed output or rows field")
+        if not (record.output_sha256 is None or (isinstance(record.output_sha256, str)
+                                                 and SHA256_HEX.match(record.output_sha256))):
+            raise WorkFileError(path, f"entry of stage {stage!r} has a malformed output_sha256 field")
         return record
 
 
@@ -108,3 +120,11 @@ class SceneManifest:
 
     def get(self, stage: str) -> StageRecord | None:
         return self.stages.get(stage)
+
+    def mark_damaged(self, stage: str, problem: str) -> None:
+        """Record that a done stage's output is not the file it wrote, and save: the next run redoes it."""
+        record = self.stages[stage]
+        record.status = STATUS_DAMAGED
+        record.error = problem
+        record.traceback = None
+        self.save()

@@ -11,6 +11,7 @@ CRCs were added have none, and read as before).
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -278,6 +279,34 @@ def footer_problem(path: str | Path, rows: int | None) -> str | None:
         return _one_line(e)
     if rows is not None and found != rows:
         return f"its footer says {found} rows, the manifest recorded {rows}"
+    return None
+
+
+def file_sha256(path: str | Path) -> str:
+    """The sha256 of a file's bytes, read once in chunks (hex)."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def content_problem(path: str | Path, sha256: str | None) -> str | None:
+    """Why a finished output's bytes are not those its stage wrote (reads the whole file), or None when they have
+    the recorded sha256, or when none was recorded (an output of an older lptpipe: unverified, trusted).
+
+    Catches what footer_problem cannot: any byte changed inside the pages. As there, a file this process may not
+    open raises WorkFileError (access_error) rather than be called damaged."""
+    if sha256 is None:
+        return None
+    path = Path(path)
+    try:
+        found = file_sha256(path)
+    except PermissionError as e:
+        raise access_error(path, e) from None
+    except FileNotFoundError:
+        return "not found"
+    except OSError as e:  # EIO: the disk cannot give the bytes back
+        return f"cannot be read ({_one_line(e)})"
+    if found != sha256:
+        return f"its sha256 is {found[:16]}..., not the {sha256[:16]}... recorded when it was written"
     return None
 
 

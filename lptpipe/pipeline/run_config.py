@@ -1,7 +1,8 @@
 """<work>/run.json: the configuration a run was started with, so `resume --work W` needs nothing else.
 
 save_run_config / load_run_config read and write the file; RunSettings is what `lptpipe run` records in it
-(dataset, scenes, overrides, checkpoint), read back by resume, status, submit and eval.
+(dataset, scenes, overrides, checkpoint, whether the dataset may lead out of its root through symbolic links), read
+back by resume, status, submit and eval.
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +83,11 @@ class RunSettings:
     checkpoint: str | None = None
     jobs: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
+    allow_symlinks_outside: bool = False  # `lptpipe run --allow-symlinks-outside`: NuScenesReader's option
+
+    def reader(self) -> NuScenesReader:
+        """The dataset of the run, opened as the run opened it."""
+        return NuScenesReader(self.dataroot, self.version, allow_symlinks_outside=self.allow_symlinks_outside)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -91,6 +97,7 @@ class RunSettings:
             "overrides": list(self.overrides),
             "checkpoint": self.checkpoint,
             "jobs": self.jobs,
+            "allow_symlinks_outside": self.allow_symlinks_outside,
         }
 
     @classmethod
@@ -103,6 +110,7 @@ class RunSettings:
                 overrides=tuple(data.get("overrides", ())),
                 checkpoint=data.get("checkpoint"),
                 jobs=int(data.get("jobs", 1)),
+                allow_symlinks_outside=data.get("allow_symlinks_outside", False),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise WorkFileError(path, f"run settings are incomplete or malformed ({e})") from None
@@ -112,6 +120,9 @@ class RunSettings:
                 raise WorkFileError(path, f"run settings: {name!r} must be a list of strings, got {value!r}")
         if settings.checkpoint is not None and not isinstance(settings.checkpoint, str):
             raise WorkFileError(path, f"run settings: 'checkpoint' must be a path or null, got {settings.checkpoint!r}")
+        if not isinstance(settings.allow_symlinks_outside, bool):
+            raise WorkFileError(path, f"run settings: 'allow_symlinks_outside' must be true or false, got "
+                                      f"{settings.allow_symlinks_outside!r}")
         return settings
 
     def params(self) -> StageParams:
@@ -148,7 +159,7 @@ def record_settings(work_dir: Path, settings: RunSettings, notes: list[str] | No
                 f"{settings.dataroot} ({settings.version}): use another --work"
             )
         if Path(old.dataroot).resolve() != Path(settings.dataroot).resolve():
-            reader = NuScenesReader(settings.dataroot, settings.version)
+            reader = settings.reader()
             absent = [s for s in old.scenes if s not in set(reader.scene_names)]
             if absent:
                 raise ConfigError(
@@ -171,9 +182,7 @@ def record_settings(work_dir: Path, settings: RunSettings, notes: list[str] | No
                     f"--work to keep both)"
                 )
         scenes = tuple(dict.fromkeys([*old.scenes, *settings.scenes]))
-        settings = RunSettings(
-            settings.dataroot, settings.version, scenes, settings.overrides, settings.checkpoint, settings.jobs
-        )
+        settings = replace(settings, scenes=scenes)
     save_run_config(work_dir, settings.to_json())
     return settings
 

@@ -1,4 +1,5 @@
-"""The state of a work dir: scenes x stages, each done, stale, failed, missing, running, interrupted or unreadable.
+"""The state of a work dir: scenes x stages, each done, stale, failed, missing, damaged, running, interrupted or
+unreadable.
 
     done         output present, entry done, and (if the stages and parameters are given) the
                  fingerprint is the one the current stages, parameters and raw inputs give
@@ -6,18 +7,22 @@
     failed       the last attempt raised; `detail` is the error
     missing      never ran, or its output file is gone or damaged (no readable footer, or not the rows
                  the entry recorded)
+    damaged      its output's bytes are not those its stage wrote (their sha256 is not the one recorded), as a
+                 run, submit, eval or `status --verify` found and recorded in the manifest, or as this call
+                 found by hashing the outputs it was asked to verify; resume redoes it and every stage after it
     running      the entry says running and the scene's lock holder is alive: another run is on it
     interrupted  the entry says running but nobody holds the scene: a run was killed there
     unreadable   the scene's manifest (or its dir) is not as lptpipe wrote it: every stage of that
                  scene, with the problem as the detail; the other scenes are shown as usual. Also one
                  stage whose output this process may not open (permissions): not called missing, since
                  its bytes may be good and a resume must not rebuild it
-Without stages and parameters, staleness cannot be computed and done means "done when it ran".
+Without stages and parameters, staleness cannot be computed and done means "done when it ran". Without `verify`
+no output is hashed (the footers alone are read), so a changed byte inside the pages still shows as done.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,24 +33,28 @@ from lptpipe.pipeline.fingerprint import DigestCache
 from lptpipe.pipeline.graph import StageGraph
 from lptpipe.pipeline.manifest import (
     MANIFEST_NAME,
+    STATUS_DAMAGED,
     STATUS_DONE,
     STATUS_FAILED,
     STATUS_RUNNING,
     SceneManifest,
     StageRecord,
 )
-from lptpipe.pipeline.parquet_io import footer_problem
+from lptpipe.pipeline.parquet_io import content_problem, footer_problem
 from lptpipe.pipeline.plan import StagePlan, plan_scene
+from lptpipe.pipeline.scene import damage_description, record_damage
 from lptpipe.pipeline.stage import Stage
 
 CELL_DONE = "done"
 CELL_STALE = "stale"
 CELL_FAILED = "failed"
 CELL_MISSING = "missing"
+CELL_DAMAGED = "damaged"
 CELL_RUNNING = "running"
 CELL_INTERRUPTED = "interrupted"
 CELL_UNREADABLE = "unreadable"
-CELL_STATES = (CELL_DONE, CELL_STALE, CELL_FAILED, CELL_MISSING, CELL_RUNNING, CELL_INTERRUPTED, CELL_UNREADABLE)
+CELL_STATES = (CELL_DONE, CELL_STALE, CELL_FAILED, CELL_MISSING, CELL_DAMAGED, CELL_RUNNING, CELL_INTERRUPTED,
+               CELL_UNREADABLE)
 
 NEVER_RAN = "never ran"  # the detail of a missing stage that has no entry: not worth a line of its own
 
@@ -55,6 +64,8 @@ class StatusCell:
     state: str
     detail: str | None = None
     scene_wide: bool = False  # the scene's problem (its manifest or dir), the same in each of its cells
+    unverified: bool = False  # asked to verify a done output that has no recorded sha256 (an older lptpipe's)
+    damage_found: bool = False  # damaged by this call's hashing: not yet recorded in the manifest
 
     def describe(self) -> str:
         """'state (detail)', or the state alone: for messages that quote one cell."""
@@ -68,6 +79,7 @@ class StatusTable:
     scenes: tuple[str, ...]
     cells: Mapping[tuple[str, str], StatusCell]  # (scene, stage) -> cell
     checked_staleness: bool
+    verified: tuple[str, ...] = ()  # the stages whose outputs were hashed
 
     def cell(self, scene: str, stage: str) -> StatusCell:
         return self.cells[(scene, stage)]
@@ -109,8 +121,10 @@ def stage_cell(
     holder: dict[str, Any] | None,
     stage: Stage | None,
     plan: StagePlan | None,
+    verify: bool = False,
 ) -> StatusCell:
-    """The state of one stage of one scene; `stage` and `plan` (both or neither) enable the staleness check."""
+    """The state of one stage of one scene; `stage` and `plan` (both or neither) enable the staleness check,
+    `verify` the hashing of a done output against its recorded sha256."""
     if record is None:
         return StatusCell(CELL_MISSING, NEVER_RAN)
     if record.status == STATUS_RUNNING:
@@ -119,6 +133,8 @@ def stage_cell(
         return StatusCell(CELL_INTERRUPTED, f"started {record.started} by pid {record.pid}, never finished")
     if record.status == STATUS_FAILED:
         return StatusCell(CELL_FAILED, record.error)
+    if record.status == STATUS_DAMAGED:
+        return StatusCell(CELL_DAMAGED, record.error)
     if record.status != STATUS_DONE:
         raise ValueError(f"unknown status {record.status!r}")
     output = scene_dir / record.output
@@ -130,12 +146,21 @@ def stage_cell(
         return StatusCell(CELL_UNREADABLE, str(e))
     if problem is not None:
         return StatusCell(CELL_MISSING, f"output {record.output} is damaged ({problem})")
+    if verify:
+        try:
+            problem = content_problem(output, record.output_sha256)
+        except WorkFileError as e:
+            return StatusCell(CELL_UNREADABLE, str(e))
+        if problem is not None:
+            return StatusCell(CELL_DAMAGED, damage_description(output, problem), damage_found=True)
+    unverified = verify and record.output_sha256 is None
     if plan is not None and stage is not None:
         if plan.fingerprint is None:
-            return StatusCell(CELL_STALE, f"cannot be fingerprinted now: {plan.error or 'upstream cannot'}")
+            return StatusCell(CELL_STALE, f"cannot be fingerprinted now: {plan.error or 'upstream cannot'}",
+                              unverified=unverified)
         if record.fingerprint != plan.fingerprint:
-            return StatusCell(CELL_STALE, stale_reason(record, stage, plan))
-    return StatusCell(CELL_DONE, f"{record.rows} rows")
+            return StatusCell(CELL_STALE, stale_reason(record, stage, plan), unverified=unverified)
+    return StatusCell(CELL_DONE, f"{record.rows} rows", unverified=unverified)
 
 
 def _scenes_in(work_dir: Path) -> list[str]:
@@ -159,11 +184,13 @@ def work_status(
     params: Mapping[str, Mapping[str, Any]] | None = None,
     resources: Any = None,
     digests: DigestCache | None = None,
+    verify: Collection[str] = (),
 ) -> StatusTable:
     """The status of every scene (default: the scene dirs that have a manifest) and stage.
 
     With `stages` and `params` (and the `resources` their inputs functions need), done entries are
-    checked against the current fingerprints, which reads and hashes every raw input once."""
+    checked against the current fingerprints, which reads and hashes every raw input once. The done outputs
+    of the stages named in `verify` are read whole and hashed; nothing is written (record_found_damage does)."""
     work_dir = Path(work_dir)
     scene_names = list(scenes) if scenes is not None else _scenes_in(work_dir)
     graph = StageGraph(stages) if stages is not None else None
@@ -188,8 +215,21 @@ def work_status(
         for name in stage_names:
             stage = graph[name] if graph is not None else None
             cells[(scene, name)] = stage_cell(manifest.get(name), scene_dir, holder, stage,
-                                              plan[name] if plan is not None else None)
-    return StatusTable(str(work_dir), stage_names, tuple(scene_names), cells, check)
+                                              plan[name] if plan is not None else None, verify=name in verify)
+    verified = tuple(name for name in stage_names if name in verify)
+    return StatusTable(str(work_dir), stage_names, tuple(scene_names), cells, check, verified)
+
+
+def record_found_damage(table: StatusTable) -> list[str]:
+    """Mark in their manifests the outputs that `table`'s hashing found damaged (each hashed again under its
+    scene's lock), so that `lptpipe resume` redoes them. Returns the scenes left as they are: another run holds them,
+    or they cannot be written."""
+    found: dict[str, list[str]] = {}
+    for (scene, stage), cell in table.cells.items():
+        if cell.damage_found:
+            found.setdefault(scene, []).append(stage)
+    return [scene for scene, stages in found.items()
+            if record_damage(Path(table.work_dir) / scene, scene, stages) is None]
 
 
 def render_status(table: StatusTable) -> str:
@@ -206,6 +246,15 @@ def render_status(table: StatusTable) -> str:
                  + ", ".join(f"{counts[s]} {s}" for s in CELL_STATES if counts[s]))
     if not table.checked_staleness:
         lines.append("(staleness not checked: the manifests alone were read, as `lptpipe status --fast` does)")
+    if table.verified:
+        unverified = sorted({stage for (_, stage), cell in table.cells.items() if cell.unverified})
+        unverified_count = sum(cell.unverified for cell in table.cells.values())
+        lines.append("(verified: every done output read whole and its sha256 compared with the one recorded"
+                     + (f"; {unverified_count} output(s) of {', '.join(unverified)} have none recorded (an older "
+                        "lptpipe wrote them) and were not verified: `lptpipe resume --from STAGE` rebuilds them"
+                        if unverified_count else "") + ")")
+    else:
+        lines.append("(outputs not hashed: `lptpipe status --verify` reads them whole and checks their sha256)")
     details = []
     for scene in table.scenes:
         cells = [(stage, table.cell(scene, stage)) for stage in table.stages]

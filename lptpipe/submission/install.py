@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lptpipe.atomic import WriteError, is_write_refused
 from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.errors import ConfigError, LptpipeError
 from lptpipe.locks import FolderItselfLock, pid_alive
@@ -106,6 +107,10 @@ def _install_locked(
             return written, moved
         stale = install_split(staging, results_dir, split)
         installed = True
+    except OSError as e:
+        if isinstance(e, WriteError) or is_write_refused(e):  # name --out, not the staging folder just removed
+            raise WriteError(results_dir, e) from e
+        raise
     finally:
         if not installed:
             roll_back_install(staging, results_dir, split)  # interrupted while moving in: the earlier one back

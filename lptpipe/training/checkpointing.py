@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from lptpipe.atomic import atomic_write_text, fsync_dir, fsync_file
+from lptpipe.atomic import WriteError, as_os_error, atomic_write_text, fsync_dir, fsync_file
 from lptpipe.errors import ConfigError
 
 CHECKPOINTS_DIR = "checkpoints"
@@ -159,8 +159,11 @@ def save_training_checkpoint(
             shutil.rmtree(final)
         os.replace(tmp, final)
         fsync_dir(root)
-    except BaseException:
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
+        cause = as_os_error(e)
+        if cause is not None:  # a full or read-only disk: name the checkpoint, not the temporary folder just removed
+            raise WriteError(root / name, cause) from e
         raise
     atomic_write_text(root / LATEST, json.dumps({"checkpoint": name, "iteration": int(state["iteration"])}) + "\n")
     for old in root.iterdir():

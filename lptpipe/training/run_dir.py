@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import Any, TextIO
 
-from lptpipe.atomic import atomic_write_text
+from lptpipe.atomic import WriteError, atomic_write_text
 from lptpipe.errors import ConfigError
 from lptpipe.locks import LOCK_NAME as LOCK_FILE
 from lptpipe.locks import FolderLock
@@ -166,8 +166,11 @@ class TrainingLog:
         atomic_write_text(self.path, "".join(f"{line}\n" for line in kept))
 
     def write(self, entry: dict[str, Any]) -> None:
-        self._file.write(json.dumps(entry) + "\n")
-        self._file.flush()
+        try:
+            self._file.write(json.dumps(entry) + "\n")
+            self._file.flush()
+        except OSError as e:  # a full disk names no file: say which
+            raise WriteError(self.path, e) from e
 
     def close(self) -> None:
         self._file.close()

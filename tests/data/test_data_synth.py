@@ -476,7 +476,8 @@ def test_bad_arguments_are_refused(tmp_path):
 
 
 def test_cli_help_explains_every_option():
-    result = CliRunner().invoke(app, ["synth", "--help"], terminal_width=200)
+    # rich sizes the help from COLUMNS, not from terminal_width: wide enough that no choice is wrapped
+    result = CliRunner().invoke(app, ["synth", "--help"], env={"COLUMNS": "200"})
     assert result.exit_code == 0
     for option in ("--out", "--version", "--seed", "--scenes", "--keyframes", "--traffic", "--sweeps", "--overwrite",
                    "--jobs"):

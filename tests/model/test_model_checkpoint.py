@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import pickle
 import re
@@ -19,6 +20,8 @@ from safetensors.torch import save_file
 from lptpipe.errors import ConfigError
 from lptpipe.model.checkpoint import (
     FORMAT,
+    check_checkpoint,
+    expected_tensors,
     load_checkpoint,
     read_checkpoint_config,
     read_checkpoint_metadata,
@@ -98,6 +101,11 @@ def test_loading_leaves_the_callers_rng_alone(saved) -> None:
 def test_missing_and_foreign_files(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"absent.safetensors: checkpoint file not found"):
         load_checkpoint(tmp_path / "absent.safetensors")
+    for reader in (load_checkpoint, check_checkpoint, read_checkpoint_metadata):
+        with pytest.raises(ConfigError, match=rf"^{tmp_path}: is a folder, not a checkpoint file$"):
+            reader(tmp_path)
+        with pytest.raises(ConfigError, match=r"^/dev/null: is a device file, not a checkpoint file$"):
+            reader("/dev/null")
     garbage = tmp_path / "garbage.safetensors"
     garbage.write_bytes(b"\x00\x01 definitely not a checkpoint")
     with pytest.raises(ConfigError, match=r"garbage.safetensors: not a safetensors file"):
@@ -133,44 +141,95 @@ def test_a_pickle_is_refused_without_being_unpickled(tmp_path: Path) -> None:
         assert not marker.exists()
 
 
-def test_missing_unexpected_and_misshaped_tensors_are_named(saved, tmp_path: Path) -> None:
+def test_missing_unexpected_misshaped_mistyped_and_nonfinite_tensors_are_named(saved, tmp_path: Path) -> None:
+    """load_checkpoint and check_checkpoint (which builds no weights) refuse the same files with the same line."""
     tensors, metadata = stored(saved)
     names = sorted(tensors)
-    dropped = {k: v for k, v in tensors.items() if k not in names[:2]}
-    path = tmp_path / "missing.safetensors"
-    save_file(dropped, str(path), metadata=metadata)
-    with pytest.raises(ConfigError, match=rf"2 tensor\(s\) missing: {names[0]}, {names[1]}"):
-        load_checkpoint(path)
-
-    extra = dict(tensors, **{"head.surprise": torch.zeros(3)})
-    path = tmp_path / "extra.safetensors"
-    save_file(extra, str(path), metadata=metadata)
-    with pytest.raises(ConfigError, match=r"1 unexpected tensor\(s\): head.surprise"):
-        load_checkpoint(path)
-
     name = "roi_heads.box_heads.0.fc1.weight"
-    reshaped = dict(tensors, **{name: torch.zeros(7, 7)})
-    path = tmp_path / "shape.safetensors"
-    save_file(reshaped, str(path), metadata=metadata)
-    expected = re.escape(f"wrong shape: {name} [7, 7] (model {list(tensors[name].shape)})")
-    with pytest.raises(ConfigError, match=expected):
-        load_checkpoint(path)
+    fc1 = tensors[name]
+    nan, inf = fc1.clone(), fc1.clone()
+    nan.view(-1)[:3] = float("nan")
+    inf.view(-1)[5] = float("inf")
+    inf.view(-1)[7] = float("-inf")
+    inf.view(-1)[9] = float("nan")
+    cases = {
+        "missing": ({k: v for k, v in tensors.items() if k not in names[:2]},
+                    f"missing 2 tensors that the configuration 'efficientlpt-lite' has: {names[0]}, {names[1]}"),
+        "extra": (dict(tensors, **{"head.surprise": torch.zeros(3)}),
+                  "1 unexpected tensor, which the configuration 'efficientlpt-lite' does not have: head.surprise"),
+        "shape": (dict(tensors, **{name: torch.zeros(7, 7)}),
+                  f"tensor '{name}' has shape (7, 7), the configuration 'efficientlpt-lite' gives "
+                  f"({fc1.shape[0]}, {fc1.shape[1]})"),
+        "kind": (dict(tensors, **{name: fc1.to(torch.int32)}),
+                 f"tensor '{name}' is int32, the configuration 'efficientlpt-lite' gives float32"),
+        "half": (dict(tensors, **{name: fc1.to(torch.float16)}),
+                 f"tensor '{name}' is float16, the configuration 'efficientlpt-lite' gives float32"),
+        "nan": (dict(tensors, **{name: nan}), f"tensor '{name}' holds NaN (3 values)"),
+        "inf": (dict(tensors, **{name: inf}), f"tensor '{name}' holds NaN (1 value) and inf (2 values)"),
+    }
+    for case, (content, message) in cases.items():
+        path = tmp_path / f"{case}.safetensors"
+        save_file(content, str(path), metadata=metadata)
+        for reader in (load_checkpoint, check_checkpoint):
+            with pytest.raises(ConfigError) as caught:
+                reader(path)
+            assert str(caught.value) == f"{path}: {message}", (case, reader.__name__)
+    assert check_checkpoint(saved) == read_checkpoint_config(saved)
 
-    kind = dict(tensors, **{name: tensors[name].to(torch.int32)})
-    path = tmp_path / "kind.safetensors"
-    save_file(kind, str(path), metadata=metadata)
-    with pytest.raises(ConfigError, match=rf"float / integer type.*{name}"):
-        load_checkpoint(path)
+
+def test_the_full_check_lists_the_first_problems_and_counts_the_rest(saved, tmp_path: Path) -> None:
+    tensors, metadata = stored(saved)
+    floats = sorted(k for k, v in tensors.items() if v.is_floating_point())
+    broken = dict(tensors, **{k: torch.full_like(tensors[k], float("nan")) for k in floats[:10]})
+    path = tmp_path / "nan10.safetensors"
+    save_file(broken, str(path), metadata=metadata)
+    with pytest.raises(ConfigError) as caught:
+        check_checkpoint(path)
+    message = str(caught.value)
+    assert "\n" not in message and message.endswith("; and 2 more tensors with NaN or inf"), message
+    assert f"tensor '{floats[7]}' holds NaN ({tensors[floats[7]].numel()} values)" in message
+    assert floats[8] not in message
+
+
+def _peak_rss_mb() -> int:
+    return int(re.search(r"VmHWM:\s+(\d+)", Path("/proc/self/status").read_text()).group(1)) // 1024
+
+
+def test_the_expected_tensors_come_from_a_network_on_the_meta_device() -> None:
+    """The shapes and dtypes check_checkpoint holds a file to are those of the real network; B5's come without
+    allocating its 79 M parameters (300 MB and more) and, where no one has yet, without importing torch._dynamo
+    (seconds on every command)."""
+    import sys
+
+    config = load_model_config("efficientlpt-lite")
+    with torch.random.fork_rng(devices=[]):
+        real = build_efficientlpt(config, NORMALISATION).state_dict()
+    assert expected_tensors(config, NORMALISATION) == {k: (tuple(t.shape), t.dtype) for k, t in real.items()}
+    dynamo_before = "torch._dynamo" in sys.modules
+    try:
+        Path("/proc/self/clear_refs").write_text("5")  # resets the peak resident size (VmHWM) to the current one
+    except OSError:
+        pytest.skip("this kernel does not let a process reset its peak memory")
+    before = _peak_rss_mb()
+    shapes = expected_tensors(load_model_config("efficientlpt-b5"), NORMALISATION)
+    assert sum(math.prod(shape) for shape, _ in shapes.values()) > 75_000_000
+    assert _peak_rss_mb() - before < 100
+    assert dynamo_before or "torch._dynamo" not in sys.modules
 
 
 def test_other_or_broken_configs(model, saved, tmp_path: Path) -> None:
     tensors, metadata = stored(saved)
-    # The lite weights under the B5 config: every tensor of the wrong size or missing.
+    # The lite weights under the B5 config: every tensor of the wrong size or missing (check_checkpoint: B5 is built
+    # on the meta device, its weights never allocated).
     b5 = dict(metadata, config=json.dumps(load_model_config("efficientlpt-b5").to_dict()))
     path = tmp_path / "b5.safetensors"
     save_file(tensors, str(path), metadata=b5)
-    with pytest.raises(ConfigError, match=r"do not fit the network its config describes \(efficientlpt-b5\)"):
-        load_checkpoint(path)
+    with pytest.raises(ConfigError) as caught:
+        check_checkpoint(path)
+    message = str(caught.value)
+    assert message.startswith(f"{path}: missing ") and "that the configuration 'efficientlpt-b5' has: " in message
+    assert re.search(r"; tensor '[^']+' has shape \([0-9, ]+\), the configuration 'efficientlpt-b5' gives", message)
+    assert re.search(r"; and \d+ more tensors of another shape or dtype$", message) and "\n" not in message
     # A config this lptpipe does not know.
     config = model.config.to_dict()
     config["htc"]["cascade_depth"] = 4

@@ -6,6 +6,7 @@ dir."""
 from __future__ import annotations
 
 import ctypes
+import json
 import os
 import pickle
 import re
@@ -58,7 +59,7 @@ def test_a_truncated_output_is_missing_in_status_and_resume_rebuilds_only_it(wor
     output = work / SCENE / "project.parquet"
     os.truncate(output, 1000)
     code, out = cli("status", "--work", work)
-    assert code == 0 and "1 scene(s) x 6 stage(s): 5 done, 1 missing" in out, out
+    assert code == 1 and "1 scene(s) x 6 stage(s): 5 done, 1 missing" in out, out
     assert f"{SCENE}  project: missing: output project.parquet is damaged (Parquet magic bytes not found" in out
     before = stage_runs(work)
     code, out = cli("resume", "--work", work, "--quiet")
@@ -76,7 +77,7 @@ def test_an_output_replaced_by_a_file_of_other_rows_is_damaged(work, finished):
     assert other != recorded
     shutil.copyfile(scene_dir / "stitch.parquet", scene_dir / "segregate.parquet")  # a readable footer
     code, out = cli("status", "--work", work, "--fast")
-    assert code == 0 and (f"segregate: missing: output segregate.parquet is damaged (its footer says {other} rows, "
+    assert code == 1 and (f"segregate: missing: output segregate.parquet is damaged (its footer says {other} rows, "
                           f"the manifest recorded {recorded})") in out, out
     before = stage_runs(work)
     code, out = cli("resume", "--work", work, "--quiet")
@@ -86,6 +87,13 @@ def test_an_output_replaced_by_a_file_of_other_rows_is_damaged(work, finished):
 
 
 def test_a_corrupt_page_fails_the_reading_stage_naming_the_file_and_the_stage_to_rerun(work, mini_root):
+    # As an older lptpipe wrote it, without the outputs' sha256 (which a run checks before a stage reads them,
+    # tests/pipeline/test_pipeline_digests.py): the page CRCs are what catches the damage then.
+    manifest = work / SCENE / "manifest.json"
+    data = json.loads(manifest.read_text())
+    for record in data["stages"].values():
+        del record["output_sha256"]
+    manifest.write_text(json.dumps(data))
     path = work / SCENE / "infer.parquet"
     data = bytearray(path.read_bytes())
     middle = len(data) // 2
@@ -135,7 +143,7 @@ def test_a_planning_failure_keeps_the_done_entries_whose_outputs_are_intact(brok
     assert code == 1 and f"{SCENE}  accumulate: {root}" in out and "not found" in out, out
     assert manifest.read_bytes() == recorded
     code, out = cli("status", "--work", work)
-    assert code == 0 and f"{SCENE}  accumulate: stale: cannot be fingerprinted now: {root}" in out, out
+    assert code == 1 and f"{SCENE}  accumulate: stale: cannot be fingerprinted now: {root}" in out, out
     away.rename(root)
     code, out = cli("resume", "--work", work, "--quiet")
     assert code == 0 and "0 stage run(s), 6 up to date" in out, out
@@ -148,7 +156,7 @@ def test_status_shows_an_unreadable_manifest_or_scene_dir_and_lists_the_other_sc
     manifest = work / SCENE / "manifest.json"
     manifest.write_text(manifest.read_text()[:100])
     code, out = cli("status", "--work", work)
-    assert code == 0, out
+    assert code == 1, out
     lines = out.splitlines()
     assert lines[1].split() == [SCENE, *["unreadable"] * 6]
     assert lines[2].split() == [other, "done", *["missing"] * 5]
@@ -158,7 +166,7 @@ def test_status_shows_an_unreadable_manifest_or_scene_dir_and_lists_the_other_sc
     shutil.rmtree(work / other)
     (work / other).write_text("not a scene dir")
     code, out = cli("status", "--work", work, "--fast")
-    assert code == 0 and f"  {other}  (scene): unreadable: {work / other}: is not a directory" in out, out
+    assert code == 1 and f"  {other}  (scene): unreadable: {work / other}: is not a directory" in out, out
     # resume fails both scenes with the same one-line messages, and no traceback.
     code, out = cli("resume", "--work", work, "--quiet")
     assert code == 1 and f"{other}  (scene): {work / other}: is not a directory; move it away to run" in out, out
@@ -210,7 +218,7 @@ def test_an_output_this_process_may_not_open_is_named_and_never_rebuilt(work):
         assert error.startswith(f"{path}: cannot be read ([Errno 13] ") and "Permission denied" in error, error
         assert error.endswith("); fix its permissions, or those of the work dir, and run again"), error
         code, out = without_permission_bypass(lambda: cli("status", "--work", work, "--fast"))
-        assert code == 0 and "1 scene(s) x 6 stage(s): 5 done, 1 unreadable" in out, out
+        assert code == 1 and "1 scene(s) x 6 stage(s): 5 done, 1 unreadable" in out, out
         assert f"  {SCENE}  project: unreadable: {path}: cannot be read (" in out and "(scene)" not in out, out
         # Not damage: a resume stops on it, naming it, rather than rebuild over what may be good work.
         code, out = without_permission_bypass(lambda: cli("resume", "--work", work, "--quiet"))

@@ -299,8 +299,8 @@ def test_a_submit_that_fails_leaves_the_earlier_submission_as_it_was(oracle_run,
         return add(self, token, labels)
 
     monkeypatch.setattr(SubmissionWriter, "add", add_until_the_disk_is_full)
-    with pytest.raises(OSError, match="No space left"):
-        cli(*submit)
+    code, out = cli(*submit)  # one line naming --out, not the staging folder it was writing in
+    assert code == 2 and out.endswith(f"error: {results}: cannot write: No space left on device"), out
     # Neither some keyframes of the new run beside those of the old, nor the staging folder.
     assert file_bytes(results) == submitted and sorted(p.name for p in results.iterdir()) == ["mini_val", "panoptic"]
     monkeypatch.setattr(SubmissionWriter, "add", add)
@@ -386,7 +386,7 @@ def test_status_shows_done_then_stale_after_a_scan_changes(broken_copy, tmp_path
     os.unlink(scan.path)
     points.tofile(scan.path)
     code, out = cli("status", "--work", work)
-    assert code == 0 and "6 stale" in out, out
+    assert code == 1 and "6 stale" in out, out
     code, out = cli("status", "--work", work, "--fast")
     assert "6 done" in out
     code, out = cli("resume", "--work", work, "--quiet")

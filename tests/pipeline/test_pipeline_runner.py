@@ -428,8 +428,8 @@ def test_status_reports_done_stale_failed_and_missing(toy):
     table = work_status(work, scenes=SCENES, stages=STAGES, params=params, resources=res)
     assert table.cell("scene-0001", "numbers").detail == "raw inputs changed"
     assert table.cell("scene-0002", "total").state == "missing"
-    assert table.counts() == {"done": 2, "stale": 3, "failed": 0, "missing": 4, "running": 0, "interrupted": 0,
-                              "unreadable": 0}
+    assert table.counts() == {"done": 2, "stale": 3, "failed": 0, "missing": 4, "damaged": 0, "running": 0,
+                              "interrupted": 0, "unreadable": 0}
     text = table.render()
     assert text.splitlines()[0].split() == ["scene", "numbers", "square", "total"]
     assert text.splitlines()[1].split() == ["scene-0001", "stale", "stale", "stale"]
