@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from lptpipe.data.tables import ALLOW_SYMLINKS_HELP
+from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
 _RESULTS_HELP = "The results folder (holds panoptic/<split>/ and <split>/submission.json)."
 _DATA_HELP = "nuScenes dataset root; its tables say which keyframes are expected."
@@ -25,6 +27,8 @@ def validate_submission(
     allow_symlinks_outside: Annotated[
         bool, typer.Option("--allow-symlinks-outside", help=ALLOW_SYMLINKS_HELP)
     ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
+    progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
 ) -> None:
     """Check a Panoptic nuScenes submission and print every problem at once.
 
@@ -35,13 +39,19 @@ def validate_submission(
     beside it are left alone), and <split>/submission.json must name the task and
     the sensors used. Exits 1 when anything is wrong.
     """
+    from tqdm import tqdm
+
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.submission.report import render_problems
     from lptpipe.submission.validator import expected_keyframes
     from lptpipe.submission.validator import validate_submission as validate
 
     reader = NuScenesReader(data, version, allow_symlinks_outside=allow_symlinks_outside)
-    problems = validate(results, reader, split, task=task)
+    bar = None
+    if show_bars(progress, quiet):
+        def bar(keyframes: list) -> tqdm:
+            return tqdm(keyframes, desc=f"validate {split}", unit="keyframe", file=sys.stderr, dynamic_ncols=True)
+    problems = validate(results, reader, split, task=task, progress=bar)
     if not problems:
         keyframes = expected_keyframes(reader, split)
         scenes = len({k.scene for k in keyframes})

@@ -18,6 +18,7 @@ from __future__ import annotations
 import io
 import json
 import os
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -90,9 +91,15 @@ def expected_keyframes(reader: NuScenesReader, split: str) -> list[ExpectedKeyfr
 
 
 def validate_submission(
-    results_dir: Path, reader: NuScenesReader, split: str, *, task: str | None = None
+    results_dir: Path,
+    reader: NuScenesReader,
+    split: str,
+    *,
+    task: str | None = None,
+    progress: Callable[[list[ExpectedKeyframe]], Iterable[ExpectedKeyframe]] | None = None,
 ) -> list[Problem]:
-    """Every problem of the submission in results_dir for split; an empty list means valid."""
+    """Every problem of the submission in results_dir for split; an empty list means valid.
+    progress: wraps the keyframes as they are checked (a tqdm bar), or None."""
     results_dir = Path(results_dir)
     if task is not None:
         check_task(task)
@@ -126,7 +133,7 @@ def validate_submission(
                 extras.append((entry.name, Path(entry.path), entry.is_dir()))
     problems.extend(_extra_problems(sorted(extras), reader, split))
 
-    for k in expected:
+    for k in progress(expected) if progress is not None else expected:
         path = folder / f"{k.token}{NPZ_SUFFIX}"
         if k.token not in present:
             problems.append(Problem(

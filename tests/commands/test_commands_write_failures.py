@@ -315,6 +315,8 @@ def test_no_bar_without_a_terminal_one_with_progress_none_with_quiet(mini_root, 
     commands = {
         "eval": _eval(mini_root, earlier_submission, tmp_path / "m.json"),
         "resume": ["resume", "--work", str(work_copy)],
+        "validate-submission": ["validate-submission", str(earlier_submission), "--data", str(mini_root),
+                                "--version", "v1.0-mini", "--split", SPLIT],
     }
     for name, args in commands.items():
         for extra, bar in (([], False), (["--progress"], True), (["--no-progress"], False),
@@ -350,7 +352,9 @@ def test_a_bar_by_default_on_a_terminal(mini_root, earlier_submission, tmp_path)
     assert not BAR.search(stderr_on_a_terminal("--quiet"))
 
 
-@pytest.mark.parametrize("command", ["run", "resume", "eval", "synth", "submit", "train", "demo"])
+@pytest.mark.parametrize(
+    "command", ["run", "resume", "eval", "synth", "submit", "validate-submission", "train", "demo"]
+)
 def test_every_long_command_takes_quiet_and_progress(command) -> None:
     result = CliRunner().invoke(app, [command, "--help"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
     assert result.exit_code == 0, result.output
