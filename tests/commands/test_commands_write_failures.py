@@ -292,6 +292,16 @@ def test_train_out_where_its_folder_cannot_be_made(mini_root, mounts, tmp_path) 
     assert_one_line(code, err, 2, f"error: {read_only / 'runs'}: cannot write: {READ_ONLY}")
 
 
+def test_train_on_a_full_disk_names_the_checkpoint_and_leaves_no_temporary(mini_root, mounts) -> None:
+    full = mounts.full(free=1024 * 1024)  # room for run.json and the log, not for a 16.8 MB checkpoint
+    code, err = lptpipe("train", "--out", full / "run", "--data", mini_root, "--version", "v1.0-mini",
+                        "--split", "mini_train", "--config", "efficientlpt-lite", "--iters", "1", "--quiet")
+    last = err.strip().splitlines()[-1]  # after the line that reports the normalisation statistics
+    assert code == 2 and "Traceback" not in err and err.count("error:") == 1, err
+    assert last.startswith(f"error: {full / 'run' / 'checkpoints'}/") and FULL in last, err
+    assert not [p for p in (full / "run").rglob("*") if ".tmp" in p.name]
+
+
 def test_synth_into_a_read_only_folder_or_a_full_disk(mounts, tmp_path) -> None:
     (tmp_path / "ro").mkdir()
     read_only = mounts.read_only(tmp_path / "ro")
