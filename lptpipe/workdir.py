@@ -6,7 +6,7 @@ final stage's output, read here for eval and submit.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -179,7 +179,10 @@ def write_submission(
     split: str,
     task: str,
     flags: Mapping[str, bool] | None = None,
+    progress: Callable[[Iterator[tuple[str, np.ndarray]]], Iterable[tuple[str, np.ndarray]]] | None = None,
 ) -> tuple[WrittenSubmission, list[Problem]]:
-    """The challenge submission of `split` from the finished scenes of a work dir (install_submission)."""
+    """The challenge submission of `split` from the finished scenes of a work dir (install_submission).
+    progress: wraps the keyframes' labels as they are written (a bar), or None."""
     labels = (pair for name in scenes for pair in iter_scene_labels(work_dir, reader, name))
-    return install_submission(labels, reader, results_dir, split, task, flags)
+    return install_submission(progress(labels) if progress is not None else labels, reader, results_dir, split,
+                              task, flags)

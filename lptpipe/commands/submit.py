@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -50,15 +51,14 @@ def submit(
     from tqdm import tqdm
 
     from lptpipe.pipeline.run_config import load_settings
-    from lptpipe.submission.install import install_submission
     from lptpipe.submission.layout import check_task, parse_meta_overrides, submission_meta
     from lptpipe.submission.report import render_problems
     from lptpipe.workdir import (
         IncompleteRunError,
         describe_unfinished,
         future_data_problem,
-        iter_scene_labels,
         unfinished_scenes,
+        write_submission,
     )
 
     errors, flags = [], {}
@@ -93,12 +93,13 @@ def submit(
         raise ConfigError(future + ", or pass --allow-future-data for offline use")
     if future:
         typer.echo(f"warning: {future}", err=True)
-    # workdir.write_submission's labels, counted by a bar over the keyframes written.
-    labels = (pair for name in scenes for pair in iter_scene_labels(work, reader, name))
     keyframes = sum(len(reader.scene(name).keyframes) for name in scenes)
-    with tqdm(labels, total=keyframes, desc=f"submit {split}", unit="keyframe", file=sys.stderr, leave=False,
-              dynamic_ncols=True, disable=not show_bars(progress, quiet)) as bar:
-        written, problems = install_submission(bar, reader, out, split, task, flags)
+
+    def bar(labels: Iterator) -> tqdm:
+        return tqdm(labels, total=keyframes, desc=f"submit {split}", unit="keyframe", file=sys.stderr, leave=False,
+                    dynamic_ncols=True, disable=not show_bars(progress, quiet))
+
+    written, problems = write_submission(work, reader, scenes, out, split, task, flags, progress=bar)
     if written.stale:
         typer.echo(
             f"removed {len(written.stale)} file(s) of an earlier submission that this one does not have", err=True
