@@ -4,17 +4,21 @@ Order: candidates are visited by descending score; equal scores are visited in a
 sort). A visited box is kept unless an already kept box overlaps it with IoU strictly greater than the threshold.
 The kept indices come back in visiting order, so they are sorted by (score descending, index ascending).
 
-Where torchvision imports, its compiled kernel does the suppression (`nms`), fed with the boxes already in our
-visiting order and strictly decreasing stand-in scores, so it has no ties to break and keeps exactly what the
-plain-torch path (`nms_torch`) keeps, up to float rounding of IoUs that sit on the threshold.
+On the CPU the suppression is a numba loop that computes each IoU only against the boxes kept so far, with
+box_ops.box_iou's float operations in its order, so it keeps exactly what the (N, N) overlap matrix of the
+torch path (used on other devices) keeps. Where torchvision imports, its compiled kernel does the suppression
+(`nms`), fed with the boxes already in our visiting order and strictly decreasing stand-in scores, so it has no
+ties to break and keeps exactly what the plain-torch path (`nms_torch`) keeps, up to float rounding of IoUs that
+sit on the threshold.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+from numba import njit
 
-from lptpipe.model.box_ops import box_iou
+from lptpipe.model.box_ops import _UNION_EPS, box_iou
 
 try:  # pragma: no cover - depends on the environment
     from torchvision.ops import nms as _torchvision_nms
@@ -56,6 +60,37 @@ def _greedy_keep(overlaps: np.ndarray) -> np.ndarray:
     return np.asarray(keep, dtype=np.int64)
 
 
+@njit(cache=True)
+def _greedy_keep_boxes(boxes: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """Greedy suppression over (N, 4) boxes already in visiting order, IoUs computed as box_iou computes them
+    (in the boxes' float type: the constants are cast to it, as torch casts a Python scalar)."""
+    n = boxes.shape[0]
+    zero = boxes.dtype.type(0.0)
+    eps = boxes.dtype.type(_UNION_EPS)
+    threshold = boxes.dtype.type(iou_threshold)
+    areas = np.empty(n, dtype=boxes.dtype)
+    for i in range(n):
+        areas[i] = max(boxes[i, 2] - boxes[i, 0], zero) * max(boxes[i, 3] - boxes[i, 1], zero)
+    removed = np.zeros(n, dtype=np.bool_)
+    keep = np.empty(n, dtype=np.int64)
+    count = 0
+    for i in range(n):
+        if removed[i]:
+            continue
+        keep[count] = i
+        count += 1
+        for j in range(i + 1, n):
+            if removed[j]:
+                continue
+            width = max(min(boxes[i, 2], boxes[j, 2]) - max(boxes[i, 0], boxes[j, 0]), zero)
+            height = max(min(boxes[i, 3], boxes[j, 3]) - max(boxes[i, 1], boxes[j, 1]), zero)
+            inter = width * height
+            union = max(areas[i] + areas[j] - inter, eps)
+            if inter / union > threshold:
+                removed[j] = True
+    return keep[:count]
+
+
 def _check(boxes: torch.Tensor, scores: torch.Tensor) -> None:
     if boxes.ndim != 2 or boxes.shape[1] != 4:
         raise ValueError(f"nms: boxes must be (N, 4), got {tuple(boxes.shape)}")
@@ -64,15 +99,19 @@ def _check(boxes: torch.Tensor, scores: torch.Tensor) -> None:
 
 
 def nms_torch(boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float) -> torch.Tensor:
-    """Plain-torch greedy NMS: int64 indices of the kept boxes, by (score descending, index ascending).
+    """Greedy NMS without torchvision: int64 indices of the kept boxes, by (score descending, index ascending).
 
-    O(N^2) time and N^2 bytes of memory for the overlap matrix.
+    On the CPU a numba loop, O(N x kept) time; elsewhere the (N, N) overlap matrix (N^2 bytes) in torch.
     """
     _check(boxes, scores)
     if boxes.shape[0] == 0:
         return torch.zeros(0, dtype=torch.int64, device=boxes.device)
     order = _visiting_order(scores)
-    keep = _greedy_keep(_overlap_matrix(boxes[order], iou_threshold))
+    ordered = boxes[order]
+    if ordered.device.type == "cpu" and ordered.dtype in (torch.float32, torch.float64):
+        keep = _greedy_keep_boxes(ordered.contiguous().numpy(), float(iou_threshold))
+    else:
+        keep = _greedy_keep(_overlap_matrix(ordered, iou_threshold))
     return order[torch.from_numpy(keep).to(order.device)]
 
 

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import njit
 from torch import nn
 
 WINDOW = 5
@@ -30,6 +32,9 @@ def nearest_window_positions(metric_range: torch.Tensor, window: int = WINDOW, k
         raise ValueError(f"metric_range must be (B, 1, H, W), got {tuple(metric_range.shape)}")
     if window % 2 != 1 or not 1 <= k <= window * window:
         raise ValueError(f"window must be odd and 1 <= k <= window**2, got window={window}, k={k}")
+    if metric_range.device.type == "cpu" and metric_range.dtype in (torch.float32, torch.float64):
+        positions = _nearest_positions(metric_range[:, 0].detach().contiguous().numpy(), window, k)
+        return torch.from_numpy(positions)
     half = window // 2
     centre = (window * window) // 2
     scores = F.unfold(F.pad(metric_range, (half, half, half, half)), window)
@@ -38,6 +43,52 @@ def nearest_window_positions(metric_range: torch.Tensor, window: int = WINDOW, k
     order = torch.sort(scores, dim=1, stable=True).indices
     del scores
     return order[:, :k].contiguous()
+
+
+@njit(cache=True)
+def _nearest_positions(ranges: np.ndarray, window: int, k: int) -> np.ndarray:
+    """nearest_window_positions on the CPU: per pixel an insertion sort of the window's scores that keeps the k
+    lowest, earlier window positions first among equals (what the stable sort gives), with the same float
+    arithmetic (|neighbour - centre| in the ranges' type; 0 m outside the image)."""
+    batch, height, width = ranges.shape
+    half = window // 2
+    centre = (window * window) // 2
+    zero = ranges.dtype.type(0.0)
+    out = np.empty((batch, k, height * width), dtype=np.int64)
+    best_score = np.empty(k, dtype=ranges.dtype)
+    best_position = np.empty(k, dtype=np.int64)
+    for b in range(batch):
+        for row in range(height):
+            for col in range(width):
+                middle = ranges[b, row, col]
+                best_score[0] = -1.0
+                best_position[0] = centre
+                filled = 1
+                for position in range(window * window):
+                    if position == centre:
+                        continue
+                    r = row + position // window - half
+                    c = col + position % window - half
+                    value = ranges[b, r, c] if 0 <= r < height and 0 <= c < width else zero
+                    score = abs(value - middle)
+                    # Insert after every kept score <= this one (stable); drop the last when full.
+                    slot = filled
+                    while slot > 0 and best_score[slot - 1] > score:
+                        slot -= 1
+                    if slot >= k:
+                        continue
+                    last = min(filled, k - 1)
+                    for move in range(last, slot, -1):
+                        best_score[move] = best_score[move - 1]
+                        best_position[move] = best_position[move - 1]
+                    best_score[slot] = score
+                    best_position[slot] = position
+                    if filled < k:
+                        filled += 1
+                pixel = row * width + col
+                for rank in range(k):
+                    out[b, rank, pixel] = best_position[rank]
+    return out
 
 
 class ProximityConv(nn.Module):

@@ -22,6 +22,7 @@ from lptpipe.model.matcher import MaxIoUMatcher
 from lptpipe.model.nms import batched_nms
 from lptpipe.model.roi_align import as_feature_list
 from lptpipe.model.sampler import RandomSampler
+from lptpipe.model.topk import stable_top_k
 
 
 class RPNHead(nn.Module):
@@ -157,8 +158,8 @@ class RegionProposalNetwork(nn.Module):
             zip(anchors, objectness, deltas, strict=True)
         ):
             count = min(pre_n, level_scores.shape[1])
-            # A stable sort, so equal scores keep anchor order and the selection is reproducible.
-            top = torch.sort(level_scores, dim=1, descending=True, stable=True).indices[:, :count]
+            # As a stable sort orders them, so equal scores keep anchor order and the selection is reproducible.
+            top = stable_top_k(level_scores, count)
             picked_deltas = torch.gather(level_deltas, 1, top[..., None].expand(-1, -1, 4))
             decoded = self.box_coder.decode(
                 level_anchors[top.reshape(-1)], picked_deltas.reshape(-1, 4), image_size

@@ -59,4 +59,7 @@ class SemanticFeedback(nn.Module):
 
     def box_features(self, projected: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
         """(R, out_channels, 7, 7): the mask-size RoI feature, adaptively average-pooled."""
-        return F.adaptive_avg_pool2d(self.mask_features(projected, rois), self.box_roi_size)
+        features = self.mask_features(projected, rois)
+        if self.mask_roi_size == self.box_roi_size:  # the pool would be the identity, at a real cost on the CPU
+            return features
+        return F.adaptive_avg_pool2d(features, self.box_roi_size)
