@@ -31,11 +31,14 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import njit
 from torch import nn
 
-from lptpipe.model.mask_redraw import redraw_mask_logits
+from lptpipe.model.mask_paste import paste_all_mask_logits
+from lptpipe.model.mask_redraw import redraw_all_mask_logits, redraw_mask_logits
 
 ML_A_SCALE = 4.0
 
@@ -200,51 +203,44 @@ class PanopticFusion(nn.Module):
     ) -> PanopticFusionResult:
         self._check(semantic_logits, boxes, scores, labels, mask_logits, ranges)
         image_size = tuple(semantic_logits.shape[1:])
+        width = image_size[1]
         device = semantic_logits.device
         logits = semantic_logits.float()
         things = self.num_thing_classes
 
-        # Steps 1-4: visit detections by score, filter by mask overlap, build FL inside each box.
+        # Steps 1-2: detections by score, every mask pasted into its box at once.
         candidates = torch.nonzero(scores >= self.score_thresh).flatten()
         candidates = candidates[torch.sort(scores[candidates], descending=True, stable=True).indices]
-        occupied = torch.zeros(image_size, dtype=torch.bool, device=device)
-        overlap_dropped = torch.zeros(boxes.shape[0], dtype=torch.bool, device=device)
-        kept, kept_fl, kept_ranges = [], [], []
-        for index in candidates.tolist():
-            pixel_range = box_pixel_range(boxes[index], image_size)
-            row0, row1, col0, col1 = pixel_range
-            pasted, mask = paste_mask(mask_logits[index], boxes[index], pixel_range, self.mask_thresh, ranges,
-                                      self.range_gate, self.range_gate_fill_width)
-            area = int(mask.sum())
-            region = occupied[row0:row1, col0:col1]
-            if area > 0 and int((region & mask).sum()) / area > self.overlap_thresh:
-                overlap_dropped[index] = True
-                continue
-            region |= mask
-            ml_a = ML_A_SCALE * pasted
-            ml_b = logits[int(labels[index]), row0:row1, col0:col1]
-            kept.append(index)
-            kept_fl.append((torch.sigmoid(ml_a) + torch.sigmoid(ml_b)) * (ml_a + ml_b))
-            kept_ranges.append(pixel_range)
+        boxes = boxes[candidates].float()
+        pasted = paste_all_mask_logits(mask_logits[candidates], boxes, image_size)
+        pixel = pasted.pixel_index(width)
+        values = pasted.logits
+        mask = torch.sigmoid(values) > self.mask_thresh
+        if self.range_gate > 0:
+            box_widths = (boxes[:, 2] - boxes[:, 0]).cpu().numpy()
+            redrawn = redraw_all_mask_logits(
+                values.cpu().numpy(), mask.cpu().numpy(), pixel, pasted.offsets, box_widths,
+                ranges.float().cpu().numpy(), self.range_gate, self.range_gate_fill_width,
+            )
+            values = torch.from_numpy(redrawn).to(device)
+            mask = torch.sigmoid(values) > self.mask_thresh
+        # Step 4 for every candidate (only the kept ones' are read).
+        sizes = torch.from_numpy(pasted.offsets[1:] - pasted.offsets[:-1]).to(device)
+        value_class = torch.repeat_interleave(labels[candidates].long(), sizes)
+        ml_a = ML_A_SCALE * values
+        ml_b = logits.reshape(logits.shape[0], -1)[value_class, torch.from_numpy(pixel).to(device)]
+        fl = (torch.sigmoid(ml_a) + torch.sigmoid(ml_b)) * (ml_a + ml_b)
 
-        # Step 5: argmax over [stuff; FL], updated one channel at a time; strict ">" keeps the first maximum.
-        stuff_logits = logits[things:]
-        winner = torch.argmax(stuff_logits, dim=0)
-        best = torch.gather(stuff_logits, 0, winner[None])[0]
-        for k, (fl, (row0, row1, col0, col1)) in enumerate(zip(kept_fl, kept_ranges, strict=True)):
-            channel = self.num_stuff_classes + k
-            if self.confine_to_box:
-                candidate = fl
-                best_region, winner_region = best[row0:row1, col0:col1], winner[row0:row1, col0:col1]
-                wins = candidate > best_region
-                best_region[wins] = candidate[wins]
-                winner_region[wins] = channel
-                continue
-            candidate = torch.zeros(image_size, dtype=best.dtype, device=device)
-            candidate[row0:row1, col0:col1] = fl
-            wins = candidate > best
-            best = torch.where(wins, candidate, best)
-            winner = torch.where(wins, torch.full_like(winner, channel), winner)
+        # Steps 3 and 5, in score order: the overlap filter, then the argmax over [stuff; FL of the kept].
+        best, winner = channel_argmax(logits[things:])
+        kept_order, dropped = _overlap_filter_and_argmax(
+            pasted.row0, pasted.row1, pasted.col0, pasted.col1, pasted.offsets, mask.cpu().numpy(),
+            fl.cpu().numpy(), float(self.overlap_thresh), best, winner, self.num_stuff_classes, self.confine_to_box,
+        )
+        winner = torch.from_numpy(winner).to(device)
+        overlap_dropped = torch.zeros(scores.shape[0], dtype=torch.bool, device=device)
+        overlap_dropped[candidates[torch.from_numpy(dropped).to(device)]] = True
+        kept = candidates[torch.from_numpy(kept_order).to(device)].tolist()
 
         # Survivors get compact ids 1..K in score order.
         won = winner >= self.num_stuff_classes
@@ -261,7 +257,7 @@ class PanopticFusion(nn.Module):
         instance_scores = scores[kept_tensor]
 
         # Step 6: everything else takes the semantic argmax; things -> void; small stuff -> void.
-        semantic_argmax = torch.argmax(logits, dim=0)
+        semantic_argmax = torch.from_numpy(channel_argmax(logits)[1]).to(device)
         semantic = torch.zeros(image_size, dtype=torch.int64, device=device)
         stuff_pixel = (~won) & (semantic_argmax >= things)
         stuff_class = semantic_argmax - things
@@ -280,3 +276,83 @@ class PanopticFusion(nn.Module):
             instance_detections=kept_tensor,
             overlap_dropped=overlap_dropped,
         )
+
+
+def channel_argmax(logits: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """(C, H, W) -> the (H, W) maximum over channels (float32) and its first channel (int64), NaN counting as the
+    largest, as torch.argmax does, in one pass over the image (torch reduces a leading dimension slowly)."""
+    return _channel_argmax(np.ascontiguousarray(logits.detach().float().cpu().numpy()))
+
+
+@njit(cache=True)
+def _channel_argmax(logits):
+    channels, height, width = logits.shape
+    best = logits[0].copy()
+    winner = np.zeros((height, width), dtype=np.int64)
+    for c in range(1, channels):
+        for r in range(height):
+            for col in range(width):
+                value = logits[c, r, col]
+                current = best[r, col]
+                if value > current or (np.isnan(value) and not np.isnan(current)):
+                    best[r, col] = value
+                    winner[r, col] = c
+    return best, winner
+
+
+@njit(cache=True)
+def _overlap_filter_and_argmax(
+    row0, row1, col0, col1, offsets, mask, fl, overlap_thresh, best, winner, num_stuff, confine_to_box
+):
+    """Steps 3 and 5 over the candidates in score order, on PastedMasks-style ragged arrays; updates best and
+    winner in place. Returns the kept candidates' positions and the dropped ones'. FL is 0 outside a box, so
+    an instance also wins the pixels outside its box whose best so far is negative; after the first kept instance
+    those lie only inside earlier kept boxes, so later ones scan the union's bounding rectangle only."""
+    height, width = best.shape
+    occupied = np.zeros((height, width), dtype=np.bool_)
+    kept = np.empty(offsets.shape[0] - 1, dtype=np.int64)
+    dropped = np.empty(offsets.shape[0] - 1, dtype=np.int64)
+    num_kept = 0
+    num_dropped = 0
+    zero = np.float32(0.0)
+    # The rectangle outside of which every best is >= 0 (the whole image until an instance is kept).
+    top, bottom, left, right = 0, height, 0, width
+    for d in range(offsets.shape[0] - 1):
+        r0, r1, c0, c1 = row0[d], row1[d], col0[d], col1[d]
+        cols = max(c1 - c0, 0)
+        area = 0
+        overlap = 0
+        for i in range(offsets[d], offsets[d + 1]):
+            if mask[i]:
+                area += 1
+                p = i - offsets[d]
+                if occupied[r0 + p // cols, c0 + p % cols]:
+                    overlap += 1
+        if area > 0 and overlap / area > overlap_thresh:
+            dropped[num_dropped] = d
+            num_dropped += 1
+            continue
+        for i in range(offsets[d], offsets[d + 1]):
+            if mask[i]:
+                p = i - offsets[d]
+                occupied[r0 + p // cols, c0 + p % cols] = True
+        channel = num_stuff + num_kept
+        kept[num_kept] = d
+        num_kept += 1
+        if not confine_to_box:
+            for r in range(top, bottom):
+                for c in range(left, right):
+                    if not (r0 <= r < r1 and c0 <= c < c1) and zero > best[r, c]:
+                        best[r, c] = zero
+                        winner[r, c] = channel
+            if num_kept == 1:
+                top, bottom, left, right = max(r0, 0), min(r1, height), max(c0, 0), min(c1, width)
+            elif r1 > r0 and c1 > c0:
+                top, bottom, left, right = min(top, r0), max(bottom, r1), min(left, c0), max(right, c1)
+        for i in range(offsets[d], offsets[d + 1]):
+            p = i - offsets[d]
+            r, c = r0 + p // cols, c0 + p % cols
+            if fl[i] > best[r, c]:
+                best[r, c] = fl[i]
+                winner[r, c] = channel
+    return kept[:num_kept], dropped[:num_dropped]

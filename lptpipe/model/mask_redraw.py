@@ -24,6 +24,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+from numba import njit
 
 from lptpipe.model.preprocess import footprint_sources
 
@@ -71,3 +72,68 @@ def redraw_mask_logits(
     inside = has_point & ((ranges - reference).abs() < max(float(min_depth), width))
     kept = pasted.clamp(min=MARGIN) if width < fill_width else pasted
     return torch.where(inside, kept, pasted.clamp(max=-MARGIN))
+
+
+def redraw_all_mask_logits(
+    pasted: np.ndarray,
+    mask: np.ndarray,
+    pixel_ranges: np.ndarray,
+    offsets: np.ndarray,
+    box_widths: np.ndarray,
+    ranges: np.ndarray,
+    min_depth: float,
+    fill_width: float,
+) -> np.ndarray:
+    """redraw_mask_logits of every detection at once, on ragged arrays (lptpipe.model.mask_paste.PastedMasks):
+    pasted float32 logits and their masks, the image pixel (row * width + col) each stands on, the detections'
+    offsets into them, their box widths (float32, x2 - x1) and the (h, w) ranges (NaN: no point). The same values
+    as the per-detection function, in its float arithmetic."""
+    return _redraw_all(
+        np.ascontiguousarray(pasted, dtype=np.float32),
+        np.ascontiguousarray(mask, dtype=np.bool_),
+        np.ascontiguousarray(pixel_ranges, dtype=np.int64),
+        np.ascontiguousarray(offsets, dtype=np.int64),
+        np.ascontiguousarray(box_widths, dtype=np.float32),
+        np.ascontiguousarray(ranges, dtype=np.float32).reshape(-1),
+        int(ranges.shape[1]),
+        float(min_depth),
+        float(fill_width),
+    )
+
+
+@njit(cache=True)
+def _redraw_all(pasted, mask, pixel, offsets, box_widths, ranges, image_width, min_depth, fill_width):
+    out = pasted.copy()
+    margin = np.float32(MARGIN)
+    for d in range(offsets.shape[0] - 1):
+        start, end = offsets[d], offsets[d + 1]
+        seeds = np.empty(end - start, dtype=np.float32)
+        points = np.empty(end - start, dtype=np.float32)
+        num_seeds = 0
+        num_points = 0
+        for i in range(start, end):
+            r = ranges[pixel[i]]
+            if np.isfinite(r):
+                points[num_points] = r
+                num_points += 1
+                if mask[i]:
+                    seeds[num_seeds] = r
+                    num_seeds += 1
+        if num_points == 0:
+            continue
+        # torch.quantile(..., interpolation="lower"): the value at floor(q * (n - 1)) of the sorted ones.
+        if num_seeds > 0:
+            reference = np.sort(seeds[:num_seeds])[math.floor(0.5 * (num_seeds - 1))]
+        else:
+            reference = np.sort(points[:num_points])[math.floor(0.25 * (num_points - 1))]
+        width = float(box_widths[d]) * float(reference) * 2.0 * math.pi / image_width
+        tolerance = np.float32(max(min_depth, width))
+        fill = width < fill_width
+        for i in range(start, end):
+            r = ranges[pixel[i]]
+            value = pasted[i]
+            if np.isfinite(r) and abs(r - reference) < tolerance:
+                out[i] = max(value, margin) if fill else value
+            else:
+                out[i] = min(value, -margin)
+    return out
