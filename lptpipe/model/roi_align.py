@@ -9,16 +9,21 @@ Semantics (torchvision / detectron2 `ROIAlign`):
 - A sample further than one pixel outside the feature map contributes 0 (it still counts in the average); one
   within that margin is clamped onto the border. An empty RoI gives zeros.
 
-`roi_align` uses torchvision's compiled kernel where torchvision imports, `roi_align_torch` otherwise. Both give
-the same values up to float rounding, so outputs are reproducible on one machine but not bit-identical across
-the two backends.
+`roi_align` uses torchvision's compiled kernel where torchvision imports; otherwise, for CPU features that need
+no gradient (inference), a numba kernel over channels-last copies of the maps (`roi_align_cpu`), which pools the
+RoIs of every FPN level in one call (MultiLevelRoIAlign); `roi_align_torch` (differentiable, any device)
+otherwise. They give the same values up to float rounding, so outputs are reproducible on one machine but not
+bit-identical across the backends.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
+import numpy as np
 import torch
+from numba import njit
 from torch import nn
 
 from lptpipe.model.box_ops import box_dtype
@@ -158,6 +163,108 @@ def roi_align_torch(
     return output.to(given)
 
 
+@njit(cache=True)
+def _roi_align_kernel(maps, map_offsets, map_shapes, roi_map, rois, scales, out_h, out_w, sampling_ratio, aligned):
+    """RoIAlign of rois (R, 5) [image, x1, y1, x2, y2], RoI r pooled from map roi_map[r]: the maps lie flattened
+    channels-last (B, H, W, C) in `maps` from map_offsets[m], map_shapes[m] = (B, H, W, C), scales[m] their
+    spatial scale. torchvision's CPU loop (the module docstring's semantics) with the channel loop innermost."""
+    num_rois = rois.shape[0]
+    channels = map_shapes[0, 3]
+    out = np.zeros((num_rois, out_h, out_w, channels), dtype=maps.dtype)
+    offset = 0.5 if aligned else 0.0
+    for r in range(num_rois):
+        m = roi_map[r]
+        height, width = map_shapes[m, 1], map_shapes[m, 2]
+        base = map_offsets[m] + int(rois[r, 0]) * height * width * channels
+        scale = scales[m]
+        x1 = rois[r, 1] * scale - offset
+        y1 = rois[r, 2] * scale - offset
+        roi_w = rois[r, 3] * scale - offset - x1
+        roi_h = rois[r, 4] * scale - offset - y1
+        if not aligned:
+            roi_w = max(roi_w, 1.0)
+            roi_h = max(roi_h, 1.0)
+        bin_h = roi_h / out_h
+        bin_w = roi_w / out_w
+        grid_h = sampling_ratio if sampling_ratio > 0 else math.ceil(bin_h)
+        grid_w = sampling_ratio if sampling_ratio > 0 else math.ceil(bin_w)
+        if grid_h <= 0 or grid_w <= 0:
+            continue  # an empty RoI keeps its zeros
+        count = grid_h * grid_w
+        for ph in range(out_h):
+            for pw in range(out_w):
+                cell = out[r, ph, pw]
+                for iy in range(grid_h):
+                    y = y1 + ph * bin_h + (iy + 0.5) * bin_h / grid_h
+                    for ix in range(grid_w):
+                        x = x1 + pw * bin_w + (ix + 0.5) * bin_w / grid_w
+                        if y < -1.0 or y > height or x < -1.0 or x > width:
+                            continue
+                        yy = min(max(y, 0.0), height - 1.0)
+                        xx = min(max(x, 0.0), width - 1.0)
+                        y_low = int(yy)
+                        x_low = int(xx)
+                        y_high = min(y_low + 1, height - 1)
+                        x_high = min(x_low + 1, width - 1)
+                        ly = yy - y_low
+                        lx = xx - x_low
+                        w1 = (1.0 - ly) * (1.0 - lx)
+                        w2 = (1.0 - ly) * lx
+                        w3 = ly * (1.0 - lx)
+                        w4 = ly * lx
+                        p1 = base + (y_low * width + x_low) * channels
+                        p2 = base + (y_low * width + x_high) * channels
+                        p3 = base + (y_high * width + x_low) * channels
+                        p4 = base + (y_high * width + x_high) * channels
+                        for c in range(channels):
+                            cell[c] += w1 * maps[p1 + c] + w2 * maps[p2 + c] + w3 * maps[p3 + c] + w4 * maps[p4 + c]
+                for c in range(channels):
+                    cell[c] /= count
+    return out
+
+
+def roi_align_cpu(
+    maps: Sequence[torch.Tensor],
+    rois: torch.Tensor,
+    roi_map: torch.Tensor,
+    output_size: int | Sequence[int],
+    spatial_scales: Sequence[float],
+    sampling_ratio: int = 0,
+    aligned: bool = True,
+) -> torch.Tensor:
+    """RoIAlign on the CPU without autograd: RoI r of rois (R, 5) is pooled from maps[roi_map[r]] (each
+    (B, C, H_m, W_m), one channel count) at spatial_scales[roi_map[r]]; (R, C, oh, ow) in the maps' dtype."""
+    out_h, out_w = _pair(output_size)
+    dtype = box_dtype(maps[0].dtype)
+    channels = maps[0].shape[1]
+    if rois.shape[0] == 0:
+        return maps[0].new_zeros((0, channels, out_h, out_w))
+    flat = [m.detach().to(dtype).permute(0, 2, 3, 1).reshape(-1) for m in maps]
+    sizes = np.array([f.numel() for f in flat], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    shapes = np.array([[m.shape[0], m.shape[2], m.shape[3], m.shape[1]] for m in maps], dtype=np.int64)
+    pooled = _roi_align_kernel(
+        torch.cat(flat).numpy(), offsets, shapes, roi_map.to(torch.int64).numpy(),
+        rois.detach().to(dtype).numpy(), np.asarray(spatial_scales, dtype=np.float64).astype(dtype_numpy(dtype)),
+        out_h, out_w, int(sampling_ratio), bool(aligned),
+    )
+    return torch.from_numpy(pooled).permute(0, 3, 1, 2).to(maps[0].dtype)
+
+
+def dtype_numpy(dtype: torch.dtype) -> type:
+    return np.float64 if dtype == torch.float64 else np.float32
+
+
+def _use_cpu_kernel(features: torch.Tensor) -> bool:
+    """The numba kernel serves CPU inference: no gradient to carry, a float type it computes in."""
+    return (
+        _torchvision_roi_align is None
+        and features.device.type == "cpu"
+        and not (torch.is_grad_enabled() and features.requires_grad)
+        and features.dtype in (torch.float32, torch.float64, torch.bfloat16, torch.float16)
+    )
+
+
 def roi_align(
     features: torch.Tensor,
     rois: torch.Tensor,
@@ -166,8 +273,13 @@ def roi_align(
     sampling_ratio: int = 0,
     aligned: bool = True,
 ) -> torch.Tensor:
-    """RoIAlign: torchvision's kernel where torchvision imports, `roi_align_torch` otherwise (same arguments)."""
+    """RoIAlign: torchvision's kernel where torchvision imports, else `roi_align_cpu` for CPU inference and
+    `roi_align_torch` for the rest (same arguments)."""
     if _torchvision_roi_align is None:
+        if _use_cpu_kernel(features):
+            _check(features, rois)
+            roi_map = torch.zeros(rois.shape[0], dtype=torch.int64)
+            return roi_align_cpu([features], rois, roi_map, output_size, [spatial_scale], sampling_ratio, aligned)
         return roi_align_torch(features, rois, output_size, spatial_scale, sampling_ratio, aligned)
     _check(features, rois)
     compute = box_dtype(features.dtype)
@@ -224,6 +336,9 @@ class MultiLevelRoIAlign(nn.Module):
             raise ValueError(f"MultiLevelRoIAlign: {len(features)} feature levels for {len(self.strides)} strides")
         _check(features[0], rois)
         levels = map_rois_to_levels(rois, len(self.strides), self.finest_scale)
+        if _use_cpu_kernel(features[0]):  # every level in one call
+            scales = [1.0 / stride for stride in self.strides]
+            return roi_align_cpu(features, rois, levels, self.output_size, scales, self.sampling_ratio, self.aligned)
         output = features[0].new_zeros((rois.shape[0], features[0].shape[1], *self.output_size))
         for level, (feature, stride) in enumerate(zip(features, self.strides, strict=True)):
             members = torch.nonzero(levels == level).flatten()
