@@ -19,6 +19,7 @@ from lptpipe.inference.oracle import OracleBackend
 from lptpipe.inference.params import InferParams
 from lptpipe.panoptic_image import PanopticImage
 from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_numpy
+from lptpipe.pipeline.prefetch import prefetch
 from lptpipe.pipeline.stage import Stage, StageContext
 from lptpipe_stages import accumulate, project
 from lptpipe_stages.resources import PipelineResources, keyframe_label_files, table_files
@@ -139,7 +140,9 @@ def run(ctx: StageContext) -> None:
     num = len(ctx.resources.scene(ctx.scene).keyframes)
     with RowGroupWriter(ctx.output, SCHEMA) as out:
         batch: list[TripletInput] = []
-        for item in ctx.progress(_triplets(ctx, backend.needs_ground_truth()), total=num, desc=f"{ctx.scene} infer"):
+        # The next triplet's image is read while the network labels this one.
+        triplets = prefetch(_triplets(ctx, backend.needs_ground_truth()), depth=batch_size + 1)
+        for item in ctx.progress(triplets, total=num, desc=f"{ctx.scene} infer"):
             batch.append(item)
             if len(batch) == batch_size:
                 for panoptic in backend.infer(batch):

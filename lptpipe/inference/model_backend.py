@@ -203,6 +203,6 @@ class ModelBackend:
                 [prepare_image(flip_range_image(item.image), model.normalisation, model.input_size) for item in batch]
             ).to(self.device)
         precision = torch.autocast("cuda", dtype=torch.bfloat16) if self.autocast else contextlib.nullcontext()
-        with torch.no_grad(), precision:
+        with torch.inference_mode(), precision:
             predictions = model(images, ranges=ranges, flipped=flipped)
         return [prediction_to_native(p, item.image) for p, item in zip(predictions, batch, strict=True)]
