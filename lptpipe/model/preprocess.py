@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import njit
 
 from lptpipe.model.normalisation import NUM_CHANNELS, Normalisation
 from lptpipe.panoptic_image import PanopticImage, compact_instances
@@ -104,17 +105,30 @@ def footprint_sources(
     # rank: the 3 x 3 ring around the nearest pixel before the 5 x 5 ring, and so on.
     nr, nc = row_candidates.shape[0], col_candidates.shape[0]
     pairs = sorted(((a, b) for a in range(nr) for b in range(nc)), key=lambda p: (max(p), p[0], p[1]))
-    chosen_rows = np.broadcast_to(row_candidates[0][:, None], (height, width)).copy()
-    chosen_cols = np.broadcast_to(col_candidates[0][None, :], (height, width)).copy()
-    found = np.zeros((height, width), dtype=bool)
-    for a, b in pairs:
-        r = row_candidates[a][:, None]
-        c = col_candidates[b][None, :]
-        usable = row_inside[a][:, None] & col_inside[b][None, :] & valid[r, c] & ~found
-        chosen_rows = np.where(usable, r, chosen_rows)
-        chosen_cols = np.where(usable, c, chosen_cols)
-        found |= usable
-    return chosen_rows, chosen_cols
+    return _first_valid_source(row_candidates, row_inside, col_candidates, col_inside, valid,
+                               np.asarray(pairs, dtype=np.int64).reshape(-1, 2))
+
+
+@njit(cache=True)
+def _first_valid_source(row_candidates, row_inside, col_candidates, col_inside, valid, pairs):
+    """Per target pixel, the first pair (in `pairs` order) whose source pixel lies in its footprint and is valid;
+    the nearest pixel (pair 0, 0) where none is."""
+    height, width = row_candidates.shape[1], col_candidates.shape[1]
+    rows = np.empty((height, width), dtype=np.int64)
+    cols = np.empty((height, width), dtype=np.int64)
+    for i in range(height):
+        for j in range(width):
+            rows[i, j] = row_candidates[0, i]
+            cols[i, j] = col_candidates[0, j]
+            for p in range(pairs.shape[0]):
+                a, b = pairs[p, 0], pairs[p, 1]
+                if row_inside[a, i] and col_inside[b, j]:
+                    r, c = row_candidates[a, i], col_candidates[b, j]
+                    if valid[r, c]:
+                        rows[i, j] = r
+                        cols[i, j] = c
+                        break
+    return rows, cols
 
 
 def _resize_nearest(
