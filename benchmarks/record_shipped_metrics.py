@@ -1,12 +1,14 @@
 """Record what the shipped model scores on the test suite's fixture dataset, for
-tests/inference/test_inference_shipped_model.py.
+tests/inference/test_inference_shipped_model.py and tests/commands/test_commands_demo.py.
 
 The fixture is the synthetic v1.0-mini dataset of tests/conftest.py (seed 0, 5 keyframes per scene,
 normal traffic); the shipped model never saw seed 0. The pipeline runs with the model backend on
 mini_val, the evaluator scores it (task tracking), and the headline metrics go to
-lptpipe/assets/efficientlpt-lite.check.json beside the checkpoint, with the checkpoint's sha256; then the
-same with the range-gated masks, under "tracking_range_gate", and with the later-view vote as well, under
-"tracking_range_gate_vote". The record names the stage overrides of each (RUNS), which the test reads.
+lptpipe/assets/efficientlpt-lite.check.json beside the checkpoint, with the checkpoint's sha256 and the settings it
+recommends. The runs (RUNS): "tracking", as `lptpipe run` runs it (the checkpoint's recommended settings);
+"tracking_vote", those and the later-view vote (future data); "tracking_method_defaults", the stage defaults
+(--method-defaults); "tracking_range_gate", the stage defaults and the range-gated masks; "tracking_range_gate_vote",
+those and the later-view vote. The record names each run's --method-defaults and --set, which the tests read.
 
     python benchmarks/record_shipped_metrics.py [--checkpoint lptpipe/assets/efficientlpt-lite.safetensors]
 """
@@ -28,16 +30,22 @@ from lptpipe.data.nuscenes import NuScenesReader  # noqa: E402
 from lptpipe.data.synth import make_dataset  # noqa: E402
 from lptpipe.evaluation.evaluate import evaluate  # noqa: E402
 from lptpipe.inference.model_backend import DEFAULT_CHECKPOINT  # noqa: E402
-from lptpipe.pipeline.run_config import RunSettings, record_settings  # noqa: E402
+from lptpipe.model.checkpoint import read_recommended_settings  # noqa: E402
+from lptpipe.pipeline.run_config import RunSettings, record_settings, with_recommended  # noqa: E402
 from lptpipe.training.checkpointing import sha256  # noqa: E402
 from lptpipe.workdir import WorkDirPredictions, execute  # noqa: E402
+from lptpipe_stages import STAGES  # noqa: E402
 
 KEYS = ("PAT", "PQ", "TQ", "PTQ", "LSTQ", "mIoU")
-# One work folder, in this order: the gate reruns infer and after it, the vote only stitch.
+# name -> whether --method-defaults, and the run's --set. One work folder, in this order: each run reruns only the
+# stages its settings change (the vote: stitch alone).
 RUNS = {
-    "tracking": [],
-    "tracking_range_gate": ["infer.range_gate=0.5"],
-    "tracking_range_gate_vote": ["infer.range_gate=0.5", "stitch.later_view_vote=true"],
+    "tracking": {"method_defaults": False, "set": []},
+    "tracking_vote": {"method_defaults": False, "set": ["stitch.later_view_vote=true"]},
+    "tracking_method_defaults": {"method_defaults": True, "set": []},
+    "tracking_range_gate": {"method_defaults": True, "set": ["infer.range_gate=0.5"]},
+    "tracking_range_gate_vote": {"method_defaults": True, "set": ["infer.range_gate=0.5",
+                                                                  "stitch.later_view_vote=true"]},
 }
 
 
@@ -47,11 +55,13 @@ def shipped_check(checkpoint: Path, scratch: Path) -> dict:
     reader = NuScenesReader(data, "v1.0-mini")
     scenes = reader.split_scene_names("mini_val")
     work = scratch / "work"
+    recommended = read_recommended_settings(checkpoint)
     record = {"checkpoint_sha256": sha256(checkpoint), "dataset": {**MINI_FIXTURE, "split": "mini_val"},
-              "overrides": RUNS}
-    for name, extra in RUNS.items():
+              "recommended": list(recommended.settings) if recommended else [], "runs": RUNS}
+    for name, run in RUNS.items():
         settings = RunSettings(dataroot=str(data), version="v1.0-mini", scenes=tuple(scenes),
-                               overrides=("infer.backend=model", *extra), checkpoint=str(checkpoint))
+                               overrides=("infer.backend=model", *run["set"]), checkpoint=str(checkpoint))
+        settings = with_recommended(settings, STAGES, run["method_defaults"])
         record_settings(work, settings)
         result = execute(work, settings, show_progress=False)
         if not result.ok:

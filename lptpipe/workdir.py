@@ -149,6 +149,7 @@ def execute(
     settings: RunSettings,
     *,
     jobs: int | None = None,
+    threads: int | None = None,
     from_stage: str | None = None,
     only_stage: str | None = None,
     scenes: Sequence[str] | None = None,
@@ -156,6 +157,7 @@ def execute(
     digests: DigestCache | None = None,
 ) -> RunResult:
     """Run the pipeline of `lptpipe_stages.STAGES` with the recorded settings; returns the runner's RunResult.
+    jobs, threads: override the recorded ones (None: as recorded; threads recorded as None: automatic).
     digests: a DigestCache that already holds the raw inputs' digests (None: a new one)."""
     return run_pipeline(
         STAGES,
@@ -164,6 +166,7 @@ def execute(
         settings.params(),
         resources=pipeline_resources(settings),
         jobs=jobs if jobs is not None else settings.jobs,
+        threads=threads if threads is not None else settings.threads,
         from_stage=from_stage,
         only_stage=only_stage,
         show_progress=show_progress,

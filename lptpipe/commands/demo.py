@@ -9,7 +9,9 @@ import typer
 
 from lptpipe.errors import ConfigError
 from lptpipe.paths import check_folder_target
+from lptpipe.pipeline.params import METHOD_DEFAULTS_HELP
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
+from lptpipe.pipeline.threads import THREADS_HELP
 
 
 def demo(
@@ -29,6 +31,7 @@ def demo(
     jobs: Annotated[
         int, typer.Option("--jobs", min=1, help="Scenes made (synthetic dataset) and processed in parallel.")
     ] = 2,
+    threads: Annotated[int | None, typer.Option("--threads", min=1, help=THREADS_HELP)] = None,
     set_: Annotated[
         list[str] | None,
         typer.Option(
@@ -37,6 +40,7 @@ def demo(
             "(repeatable); the stages it changes rerun.",
         ),
     ] = None,
+    method_defaults: Annotated[bool, typer.Option("--method-defaults", help=METHOD_DEFAULTS_HELP)] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
     progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
 ) -> None:
@@ -45,7 +49,8 @@ def demo(
 
     Everything lands under --dir: data/ (a synthetic nuScenes v1.0-mini dataset), work/ (the pipeline's
     Parquet intermediates and manifests), results/ (the submission) and metrics.json. Running it again
-    reuses what is there and redoes only what changed.
+    reuses what is there and redoes only what changed. The model runs with the settings its checkpoint recommends,
+    as `lptpipe run` does (--method-defaults: the stage defaults).
     """
     import dataclasses
 
@@ -55,7 +60,7 @@ def demo(
     from lptpipe.evaluation.evaluate import fed_evaluator
     from lptpipe.evaluation.table import render_table, render_tq_table
     from lptpipe.inference.model_backend import check_checkpoint_option
-    from lptpipe.pipeline.run_config import RunSettings, record_settings
+    from lptpipe.pipeline.run_config import RunSettings, record_settings, settings_line, with_recommended
     from lptpipe.submission.report import render_problems
     from lptpipe.workdir import WorkDirPredictions, execute, future_data_problem, write_submission
     from lptpipe_stages import STAGES
@@ -69,7 +74,9 @@ def demo(
         overrides=(*(set_ or []), f"infer.backend={backend}"),
         checkpoint=str(checkpoint.resolve()) if checkpoint else None,
         jobs=jobs,
+        threads=threads,
     )
+    settings = with_recommended(settings, STAGES, method_defaults)
     params = settings.checked_params(STAGES)  # a bad --set stops the demo before any data is made or anything recorded
     check_folder_target(directory, "--dir")
     check_checkpoint_option(checkpoint, params)
@@ -85,6 +92,9 @@ def demo(
     scenes = reader.whole_split_scene_names(split)  # the submission and the score need all of mini_val
     settings = dataclasses.replace(settings, scenes=tuple(scenes))
     record_settings(work, settings)
+    line = settings_line(settings)
+    if line and not quiet:
+        typer.echo(line, err=True)
     bars = show_bars(progress, quiet)
     result = execute(work, settings, scenes=scenes, show_progress=bars)
     typer.echo(result.summary(), err=True)

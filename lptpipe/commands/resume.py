@@ -15,6 +15,11 @@ def resume(
     jobs: Annotated[
         int | None, typer.Option("--jobs", min=1, help="Scenes in parallel (default: as the run was started).")
     ] = None,
+    threads: Annotated[
+        int | None,
+        typer.Option("--threads", min=1, help="torch, numba and BLAS threads per worker (default: as the run was "
+                     "started; for a run without --threads, the CPUs this process may use divided by --jobs)."),
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
     progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
     from_stage: Annotated[
@@ -36,7 +41,8 @@ def resume(
 
     settings = load_settings(work)
     check_checkpoint_fits(settings.checkpoint, settings.params())
-    result = execute(work, settings, jobs=jobs, from_stage=from_stage, show_progress=show_bars(progress, quiet))
+    result = execute(work, settings, jobs=jobs, threads=threads, from_stage=from_stage,
+                     show_progress=show_bars(progress, quiet))
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)

@@ -10,7 +10,9 @@ import typer
 from lptpipe.data.tables import ALLOW_SYMLINKS_HELP
 from lptpipe.errors import ConfigError
 from lptpipe.paths import check_not_precious
+from lptpipe.pipeline.params import METHOD_DEFAULTS_HELP
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
+from lptpipe.pipeline.threads import THREADS_HELP
 
 if TYPE_CHECKING:
     from lptpipe.pipeline.fingerprint import DigestCache
@@ -43,10 +45,12 @@ def run(
         ),
     ] = None,
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Scenes processed in parallel (worker processes).")] = 1,
+    threads: Annotated[int | None, typer.Option("--threads", min=1, help=THREADS_HELP)] = None,
     set_: Annotated[
         list[str] | None,
         typer.Option("--set", help="Override a stage parameter, e.g. --set backproject.k=7 (repeatable)."),
     ] = None,
+    method_defaults: Annotated[bool, typer.Option("--method-defaults", help=METHOD_DEFAULTS_HELP)] = False,
     from_stage: Annotated[
         str | None, typer.Option("--from", help="Rerun this stage and all after it, even if up to date.")
     ] = None,
@@ -66,13 +70,16 @@ def run(
     Stages that are already done with the same inputs and parameters are skipped; a changed parameter
     reruns that stage and those after it. One failing scene does not stop the others: the command
     ends with a summary of what failed and why, and exits 1.
+
+    With the model backend, the settings the checkpoint recommends for its network apply (the shipped model's:
+    benchmarks/RESULTS.md) unless --method-defaults; a --set wins over both. The work dir records which.
     """
     from lptpipe.config_files import official_splits
     from lptpipe.data.nuscenes import NuScenesReader, check_scene_names
     from lptpipe.inference.model_backend import check_checkpoint_option
     from lptpipe.pipeline.fingerprint import DigestCache
     from lptpipe.pipeline.graph import StageGraph
-    from lptpipe.pipeline.run_config import RunSettings, record_settings
+    from lptpipe.pipeline.run_config import RunSettings, record_settings, settings_line, with_recommended
     from lptpipe.workdir import execute
     from lptpipe_stages import STAGES
 
@@ -96,8 +103,10 @@ def run(
         overrides=tuple(overrides),
         checkpoint=str(Path(checkpoint).resolve()) if checkpoint else None,
         jobs=jobs,
+        threads=threads,
         allow_symlinks_outside=allow_symlinks_outside,
     )
+    settings = with_recommended(settings, STAGES, method_defaults)
     params = settings.checked_params(STAGES)  # a bad --set fails here, before anything is recorded
     if params["infer"]["backend"] == "oracle" and not reader.has_panoptic:
         raise ConfigError(
@@ -112,8 +121,11 @@ def run(
     record_settings(work, settings, notes)
     for note in notes:
         typer.echo(f"note: {note}", err=True)
-    result = execute(work, settings, jobs=jobs, from_stage=from_stage, only_stage=only_stage, scenes=scenes,
-                     show_progress=show_bars(progress, quiet), digests=digests)
+    line = settings_line(settings)
+    if line and not quiet:
+        typer.echo(line, err=True)
+    result = execute(work, settings, jobs=jobs, threads=threads, from_stage=from_stage, only_stage=only_stage,
+                     scenes=scenes, show_progress=show_bars(progress, quiet), digests=digests)
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)

@@ -9,15 +9,19 @@ file's header, and the values are read one tensor at a time), for commands that 
 
 Metadata keys: "format" (FORMAT), "format_version" (FORMAT_VERSION), "config" (ModelConfig.to_dict as JSON),
 "normalisation" (Normalisation.to_dict as JSON), plus whatever string pairs the caller adds (the trainer's
-iteration, data, ...).
+iteration, data, ...), and "recommended_settings" / "recommended_settings_chosen_on": the test-time settings the
+network is best run with and where they were chosen (write_recommended_settings, read_recommended_settings).
 """
 
 from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+import struct
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,11 +30,12 @@ from safetensors.torch import load_file, save_file
 from torch.overrides import TorchFunctionMode
 
 from lptpipe.atomic import atomic_write
-from lptpipe.config_files import dotted_items
+from lptpipe.config_files import dotted_items, load_config_file
 from lptpipe.errors import ConfigError
 from lptpipe.model.config import ModelConfig
 from lptpipe.model.efficientlpt import EfficientLPT, build_efficientlpt
 from lptpipe.model.normalisation import Normalisation
+from lptpipe.overrides import apply_overrides, split_override
 from lptpipe.paths import path_kind
 
 FORMAT = "lptpipe-efficientlpt"
@@ -331,3 +336,109 @@ def load_checkpoint(
     _raise_nonfinite(path, [p for name in sorted(tensors) if (p := nonfinite_problem(name, tensors[name]))])
     model.load_state_dict(tensors, strict=True)
     return model.to(device).eval()
+
+
+# Recommended settings -------------------------------------------------------------------------------------------------
+
+RECOMMENDED_KEY = "recommended_settings"  # JSON list of --set strings ("section.key=value")
+RECOMMENDED_CHOSEN_ON_KEY = "recommended_settings_chosen_on"  # where they were chosen, in a few words
+# What a checkpoint may not recommend, and why: `lptpipe run` applies a recommendation unasked. The vote is
+# lptpipe.workdir.FUTURE_DATA_PARAMS' (a layer this one cannot import; tests/commands/test_commands_recommended.py
+# holds the two together).
+NOT_RECOMMENDABLE = {
+    "stitch.later_view_vote": "the later-view vote reads later scans (future data, which the challenge forbids), so "
+                              "only a user's own --set may turn it on",
+    "infer.backend": "recommended settings apply to the model backend only, so they cannot choose it",
+}
+
+
+@dataclass(frozen=True)
+class RecommendedSettings:
+    """The test-time settings a checkpoint recommends for its network (--set strings, applied in order before the
+    user's own), and where they were chosen."""
+
+    settings: tuple[str, ...]
+    chosen_on: str
+
+
+def check_recommended_settings(settings: Sequence[str], defaults: Mapping[str, Mapping[str, Any]] | None = None
+                               ) -> None:
+    """ConfigError unless every entry is a --set string that apply_overrides takes against `defaults` (None: the
+    installed manifests/stages.toml) and names no NOT_RECOMMENDABLE parameter."""
+    stage_defaults = defaults if defaults is not None else load_config_file("stages.toml")
+    for text in settings:
+        if not isinstance(text, str):
+            raise ConfigError(f"recommended setting {text!r} is not a \"section.key=value\" string")
+        try:
+            section, keys, _ = split_override(text)
+            apply_overrides(stage_defaults, [text])
+        except ConfigError as e:
+            raise ConfigError(f"recommended setting {text!r} is not one this lptpipe takes ({e})") from None
+        reason = NOT_RECOMMENDABLE.get(".".join([section, *keys]))
+        if reason:
+            raise ConfigError(f"recommends {text!r}, which a checkpoint may not: {reason}")
+
+
+def read_recommended_settings(path: str | Path, defaults: Mapping[str, Mapping[str, Any]] | None = None
+                              ) -> RecommendedSettings | None:
+    """The settings a checkpoint recommends, checked (check_recommended_settings); None where it recommends none,
+    as every model `lptpipe train` makes. ConfigError naming the file otherwise."""
+    path = Path(path)
+    metadata = _open_metadata(path)
+    raw = metadata.get(RECOMMENDED_KEY)
+    if raw is None:
+        return None
+    try:
+        settings = json.loads(raw)
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path}: checkpoint metadata {RECOMMENDED_KEY!r} is not valid JSON ({e})") from None
+    if not isinstance(settings, list) or not all(isinstance(s, str) for s in settings):
+        raise ConfigError(f"{path}: checkpoint metadata {RECOMMENDED_KEY!r} must be a JSON list of "
+                          f"\"section.key=value\" strings, got {raw[:200]!r}")
+    try:
+        check_recommended_settings(settings, defaults)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    if not settings:
+        return None
+    return RecommendedSettings(tuple(settings), metadata.get(RECOMMENDED_CHOSEN_ON_KEY, ""))
+
+
+def write_recommended_settings(
+    source: str | Path,
+    target: str | Path,
+    settings: Sequence[str],
+    chosen_on: str,
+    defaults: Mapping[str, Mapping[str, Any]] | None = None,
+) -> None:
+    """Write `target`: the checkpoint `source` recommending `settings` (checked: check_recommended_settings),
+    chosen on `chosen_on`; no settings: recommending none. Atomic; source and target may be one file.
+
+    The tensors and the other metadata stay as they are, byte for byte: the safetensors header is rewritten
+    (keys sorted) and the data after it copied. So the same source and settings give the same bytes, which
+    safetensors' own writer does not promise (it orders the metadata at random), and the shipped model's
+    recorded sha256 survives a second stamp.
+    """
+    source, target = Path(source), Path(target)
+    _open_metadata(source)  # an lptpipe checkpoint, of this format version
+    settings = list(settings)
+    check_recommended_settings(settings, defaults)
+    if settings and not chosen_on.strip():
+        raise ConfigError("recommended settings need a chosen_on: where they were chosen (which worlds)")
+    with open(source, "rb") as f:
+        (size,) = struct.unpack("<Q", f.read(8))
+        header = json.loads(f.read(size))
+        data = f.read()
+    metadata = {k: v for k, v in header.pop("__metadata__", {}).items()
+                if k not in (RECOMMENDED_KEY, RECOMMENDED_CHOSEN_ON_KEY)}
+    if settings:
+        metadata[RECOMMENDED_KEY] = json.dumps(settings)
+        metadata[RECOMMENDED_CHOSEN_ON_KEY] = chosen_on
+    text = json.dumps({"__metadata__": metadata, **header}, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the data starts 8-byte aligned, as safetensors writes it
+
+    def write(temporary: Path) -> None:
+        temporary.write_bytes(struct.pack("<Q", len(text)) + text + data)
+        os.chmod(temporary, 0o666 & ~_umask())
+
+    atomic_write(target, write, tmp=target.with_name(f".{target.name}.{os.getpid()}.tmp"))

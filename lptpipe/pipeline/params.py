@@ -11,6 +11,11 @@ from lptpipe.errors import ConfigError
 StageParams = dict[str, dict[str, Any]]  # section (usually the stage name) -> parameter -> value
 
 STAGES_MANIFEST = "stages.toml"
+METHOD_DEFAULTS_HELP = (
+    "Run the method with its own default settings (manifests/stages.toml) instead of the settings the model "
+    "checkpoint recommends for its network (the shipped model's: benchmarks/RESULTS.md). Your --set values apply "
+    "either way; the oracle backend never uses recommended settings."
+)
 
 
 def load_stage_defaults(path: str | Path | None = None) -> StageParams:

@@ -3,7 +3,8 @@
 Not concurrent.futures: when one of its workers dies (out-of-memory killer, segfault in a native
 library) it breaks every pending future. Here the parent knows which scene each worker holds, so a
 dead worker fails only that scene, and a fresh worker takes the next one. Workers are started with
-"spawn" (no inherited threads or CUDA state) and die with the parent (PR_SET_PDEATHSIG on Linux).
+"spawn" (no inherited threads or CUDA state), with the threads the runner chose for each (threads.py), and die
+with the parent (PR_SET_PDEATHSIG on Linux).
 The parent plans each scene just before handing it out, so planning overlaps the workers' work.
 """
 
@@ -29,6 +30,7 @@ from lptpipe.pipeline.progress import quiet_progress
 from lptpipe.pipeline.result import SceneResult
 from lptpipe.pipeline.scene import run_scene
 from lptpipe.pipeline.stage import Stage
+from lptpipe.pipeline.threads import apply_threads, environment, thread_env
 
 PR_SET_PDEATHSIG = 1
 
@@ -44,8 +46,10 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def _worker_main(
-    conn: Connection, parent_pid: int, stages: Sequence[Stage], work_dir: Path, selection: Selection, resources: Any
+    conn: Connection, parent_pid: int, stages: Sequence[Stage], work_dir: Path, selection: Selection, resources: Any,
+    threads: int,
 ) -> None:
+    apply_threads(threads)  # before any stage: torch and numba size their pools on first use
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it stops us
     _die_with_parent(parent_pid)
     graph = StageGraph(stages)
@@ -97,8 +101,11 @@ def run_in_workers(
     resources: Any,
     plans: Iterator[ScenePlan],
     on_result: Callable[[SceneResult], None],
+    *,
+    threads: int,
 ) -> None:
-    """Run every plan from `plans` on `jobs` workers; `on_result` gets each SceneResult as it comes."""
+    """Run every plan from `plans` on `jobs` workers of `threads` threads each (lptpipe.pipeline.threads);
+    `on_result` gets each SceneResult as it comes."""
     check_picklable(graph, resources)
     ctx = mp.get_context("spawn")
     workers: list[_Worker] = []
@@ -108,10 +115,13 @@ def run_in_workers(
         # Not a daemon: a stage may start processes of its own (e.g. a DataLoader's workers).
         process = ctx.Process(
             target=_worker_main,
-            args=(child_end, os.getpid(), graph.stages, work_dir, selection, resources),
+            args=(child_end, os.getpid(), graph.stages, work_dir, selection, resources, threads),
             name="lptpipe-scene-worker",
         )
-        process.start()
+        # A spawned child starts with the parent's environment: the variables must be there at start() only, since
+        # its libraries read them at import (before _worker_main runs, while the stages are unpickled).
+        with environment(thread_env(threads)):
+            process.start()
         child_end.close()
         worker = _Worker(process, parent_end)
         workers.append(worker)

@@ -54,6 +54,9 @@ class Failure:
 class RunResult:
     work_dir: str
     scenes: tuple[SceneResult, ...]
+    workers: int = 1  # 1: in-process
+    threads: int | None = None  # torch, numba and BLAS threads of each worker (None: not recorded)
+    cpus: int | None = None  # the CPUs the run could use (lptpipe.pipeline.threads.available_cpus)
 
     @property
     def ok(self) -> bool:
@@ -85,14 +88,28 @@ class RunResult:
                     found.append(Failure(scene.scene, outcome.stage, outcome.message or "blocked"))
         return found
 
+    def parallelism(self) -> str | None:
+        """'2 worker(s) x 1 thread(s) on 2 CPU(s)': what the run chose; None if it did not record it."""
+        if self.threads is None:
+            return None
+        text = f"{self.workers} worker(s) x {self.threads} thread(s)"
+        if self.cpus is not None:
+            text += f" on {self.cpus} CPU(s)"
+            if self.workers * self.threads > self.cpus:
+                text += " (more threads than CPUs)"  # only an explicit thread count gets here
+        return text
+
     def summary(self) -> str:
-        """Counts, then one line per failure (scene, stage, why), then the stages' notes."""
+        """Counts, the workers and threads, then one line per failure (scene, stage, why), then the stages' notes."""
         counts = self.counts()
         bad = [s.scene for s in self.scenes if not s.ok]
         lines = [
             f"{len(self.scenes)} scene(s): {counts[RAN]} stage run(s), {counts[SKIPPED]} up to date, "
             f"{counts[FAILED]} failed, {counts[BLOCKED]} blocked; {len(bad)} scene(s) with failures"
         ]
+        parallelism = self.parallelism()
+        if parallelism is not None:
+            lines.append(parallelism)
         failures = self.failures()
         if failures:
             lines.append("failures:")

@@ -1,8 +1,8 @@
 """<work>/run.json: the configuration a run was started with, so `resume --work W` needs nothing else.
 
 save_run_config / load_run_config read and write the file; RunSettings is what `lptpipe run` records in it
-(dataset, scenes, overrides, checkpoint, whether the dataset may lead out of its root through symbolic links), read
-back by resume, status, submit and eval.
+(dataset, scenes, overrides, checkpoint, whether the dataset may lead out of its root through symbolic links, the
+checkpoint's recommended settings it applies: with_recommended), read back by resume, status, submit and eval.
 """
 
 from __future__ import annotations
@@ -28,6 +28,10 @@ from lptpipe.timestamps import utc_now
 
 RUN_CONFIG_NAME = "run.json"
 RUN_CONFIG_FORMAT = 1
+# Where a run's settings come from, besides its overrides: the checkpoint's recommended settings, the stage defaults
+# asked for (--method-defaults), or the stage defaults where nothing was recommended (the oracle, or a checkpoint
+# that recommends nothing).
+SETTINGS_SOURCES = ("checkpoint", "method-defaults", "none")
 
 
 def _json_default(value: Any) -> Any:
@@ -82,8 +86,13 @@ class RunSettings:
     overrides: tuple[str, ...] = ()
     checkpoint: str | None = None
     jobs: int = 1
+    threads: int | None = None  # per worker; None: the CPUs divided by the workers (lptpipe.pipeline.threads)
     extra: dict[str, Any] = field(default_factory=dict)
     allow_symlinks_outside: bool = False  # `lptpipe run --allow-symlinks-outside`: NuScenesReader's option
+    # The checkpoint's recommended settings the run applies before its overrides (with_recommended), and where the
+    # run's settings come from (SETTINGS_SOURCES); a run.json from before they were recorded reads as none.
+    recommended: tuple[str, ...] = ()
+    settings_source: str = "none"
 
     def reader(self) -> NuScenesReader:
         """The dataset of the run, opened as the run opened it."""
@@ -97,7 +106,10 @@ class RunSettings:
             "overrides": list(self.overrides),
             "checkpoint": self.checkpoint,
             "jobs": self.jobs,
+            "threads": self.threads,
             "allow_symlinks_outside": self.allow_symlinks_outside,
+            "recommended": list(self.recommended),
+            "settings_source": self.settings_source,
         }
 
     @classmethod
@@ -110,23 +122,39 @@ class RunSettings:
                 overrides=tuple(data.get("overrides", ())),
                 checkpoint=data.get("checkpoint"),
                 jobs=int(data.get("jobs", 1)),
+                threads=data.get("threads"),  # absent before lptpipe recorded it: automatic
                 allow_symlinks_outside=data.get("allow_symlinks_outside", False),
+                recommended=tuple(data.get("recommended", ())),
+                settings_source=data.get("settings_source", "none"),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise WorkFileError(path, f"run settings are incomplete or malformed ({e})") from None
         # A hand edit must not turn "scene-0061" into ten one-letter scenes.
-        for name, value in (("scenes", data["scenes"]), ("overrides", data.get("overrides", []))):
+        for name, value in (("scenes", data["scenes"]), ("overrides", data.get("overrides", [])),
+                            ("recommended", data.get("recommended", []))):
             if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
                 raise WorkFileError(path, f"run settings: {name!r} must be a list of strings, got {value!r}")
         if settings.checkpoint is not None and not isinstance(settings.checkpoint, str):
             raise WorkFileError(path, f"run settings: 'checkpoint' must be a path or null, got {settings.checkpoint!r}")
+        if settings.threads is not None and (
+            isinstance(settings.threads, bool) or not isinstance(settings.threads, int) or settings.threads < 1
+        ):
+            raise WorkFileError(path, f"run settings: 'threads' must be a positive integer or null, got "
+                                      f"{settings.threads!r}")
         if not isinstance(settings.allow_symlinks_outside, bool):
             raise WorkFileError(path, f"run settings: 'allow_symlinks_outside' must be true or false, got "
                                       f"{settings.allow_symlinks_outside!r}")
+        if settings.settings_source not in SETTINGS_SOURCES:
+            raise WorkFileError(path, f"run settings: 'settings_source' must be one of "
+                                      f"{', '.join(SETTINGS_SOURCES)}, got {settings.settings_source!r}")
+        if settings.recommended and settings.settings_source != "checkpoint":
+            raise WorkFileError(path, f"run settings: 'recommended' holds settings but 'settings_source' is "
+                                      f"{settings.settings_source!r}, not 'checkpoint'")
         return settings
 
     def params(self) -> StageParams:
-        return apply_overrides(load_stage_defaults(), list(self.overrides))
+        """The stage defaults, then the recommended settings, then the overrides: a --set wins over both."""
+        return apply_overrides(load_stage_defaults(), [*self.recommended, *self.overrides])
 
     def checked_params(self, stages: Sequence[Stage]) -> StageParams:
         """params(), each section checked by its stage (ConfigError): what a new run must pass before it is
@@ -200,3 +228,54 @@ def settings_change(old: RunSettings, new: RunSettings) -> str:
         shipped = "the shipped model"
         changes.append(f"checkpoint: {old.checkpoint or shipped} -> {new.checkpoint or shipped}")
     return ", ".join(changes)
+
+
+def with_recommended(settings: RunSettings, stages: Sequence[Stage], method_defaults: bool = False) -> RunSettings:
+    """A new run's `settings` with the settings it runs by recorded: for the model backend, the checkpoint's
+    recommended settings (lptpipe.model.checkpoint.read_recommended_settings), unless `method_defaults` asks for
+    the stage defaults; for the oracle none, whatever is asked (a recommendation is for a network). ConfigError,
+    naming the checkpoint, where its recommendation is malformed, names what a checkpoint may not set, or fails a
+    stage's check."""
+    from lptpipe.inference.model_backend import resolve_checkpoint
+    from lptpipe.model.checkpoint import read_recommended_settings
+
+    defaults = load_stage_defaults()
+    # The backend is the user's: a checkpoint may not recommend one (NOT_RECOMMENDABLE).
+    backend = apply_overrides(defaults, list(settings.overrides))["infer"]["backend"]
+    asked = "method-defaults" if method_defaults else "none"
+    if backend != "model" or method_defaults:
+        return replace(settings, recommended=(), settings_source=asked)
+    checkpoint = resolve_checkpoint(settings.checkpoint)
+    recommendation = read_recommended_settings(checkpoint, defaults)
+    if recommendation is None:
+        return replace(settings, recommended=(), settings_source="none")
+    try:
+        check_stage_params(stages, apply_overrides(defaults, list(recommendation.settings)))
+    except ConfigError as e:
+        raise ConfigError(f"{checkpoint}: its recommended settings fail a stage's check: {e}") from None
+    return replace(settings, recommended=recommendation.settings, settings_source="checkpoint")
+
+
+def settings_line(settings: RunSettings) -> str | None:
+    """One line on where a model run's settings come from, for `lptpipe run` and `demo` to print; None for the
+    oracle, which no recommendation concerns."""
+    from lptpipe.overrides import split_override
+
+    if settings.params()["infer"]["backend"] != "model":
+        return None
+    if settings.settings_source == "method-defaults":
+        return ("settings: the method's defaults (manifests/stages.toml), as --method-defaults asks, not the "
+                "checkpoint's recommended ones")
+    if settings.settings_source != "checkpoint":
+        return "settings: the method's defaults (manifests/stages.toml): the checkpoint recommends none"
+
+    def key(text: str) -> str:
+        section, keys, _ = split_override(text)
+        return ".".join([section, *keys])
+
+    own = {key(text) for text in settings.overrides}
+    replaced = [key(text) for text in settings.recommended if key(text) in own]
+    line = f"settings: the checkpoint's recommended ({', '.join(settings.recommended)})"
+    if replaced:
+        line += f", but your --set for {', '.join(replaced)}"
+    return line + "; --method-defaults for the method's defaults (manifests/stages.toml)"

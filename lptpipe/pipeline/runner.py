@@ -27,6 +27,7 @@ from lptpipe.pipeline.progress import quiet_progress, tqdm_progress
 from lptpipe.pipeline.result import RunResult, SceneResult
 from lptpipe.pipeline.scene import check_scene_name, run_scene
 from lptpipe.pipeline.stage import Stage
+from lptpipe.pipeline.threads import available_cpus, threads_applied, threads_per_worker
 
 
 def run_pipeline(
@@ -41,6 +42,7 @@ def run_pipeline(
     only_stage: str | None = None,
     show_progress: bool = True,
     digests: DigestCache | None = None,
+    threads: int | None = None,
 ) -> RunResult:
     """Run `stages` (in order) for every scene; outputs go to <work_dir>/<scene>/<stage>.parquet.
 
@@ -48,6 +50,8 @@ def run_pipeline(
     resources: handed to every stage's inputs() and run() as is; with jobs > 1 it is pickled to each
       worker once, so it must be picklable (so must the stage functions: module-level functions).
     jobs: 1 runs scenes one after the other in this process; N runs N worker processes.
+    threads: torch, numba and BLAS threads per worker (in-process: for the run only); None: the CPUs this process
+      may use divided by the workers, so that they do not oversubscribe them. The result records the choice.
     from_stage: rerun that stage and everything downstream of it even if up to date.
     only_stage: run only that stage (rerun), if its upstream outputs are done and current.
     digests: the raw-input digest memo; pass one to share it between calls (e.g. run then status).
@@ -68,7 +72,10 @@ def run_pipeline(
     duplicates = sorted(name for name, n in Counter(scenes).items() if n > 1)
     if duplicates:
         raise ConfigError(f"scenes listed more than once: {', '.join(duplicates)}")
-    if jobs > 1 and len(scenes) > 1:
+    workers = min(jobs, len(scenes)) if jobs > 1 and len(scenes) > 1 else 1
+    cpus = available_cpus()
+    threads = threads_per_worker(workers, threads, cpus)
+    if workers > 1:
         check_picklable(graph, resources)
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -92,12 +99,13 @@ def run_pipeline(
             bar.set_postfix(failed=failed)
 
     try:
-        if jobs == 1 or len(scenes) <= 1:
+        if workers == 1:
             progress = tqdm_progress if show_progress else quiet_progress
-            for plan in plans():
-                collect(run_scene(graph, plan, work_dir, selection, resources, progress))
+            with threads_applied(threads):
+                for plan in plans():
+                    collect(run_scene(graph, plan, work_dir, selection, resources, progress))
         else:
-            run_in_workers(min(jobs, len(scenes)), graph, work_dir, selection, resources, plans(), collect)
+            run_in_workers(workers, graph, work_dir, selection, resources, plans(), collect, threads=threads)
     finally:
         bar.close()
-    return RunResult(str(work_dir), tuple(results[s] for s in scenes))
+    return RunResult(str(work_dir), tuple(results[s] for s in scenes), workers=workers, threads=threads, cpus=cpus)

@@ -21,6 +21,9 @@ them where the round has base = true. The last model is the recipe's. manifests/
     [[rounds]]
     base = true                    # required
     [[rounds.siblings]]            # one or more, each like a cycle
+    [recommended]                  # optional: the test-time settings the final model recommends (its checkpoint's
+    settings = [...]               # recommended_settings, which `lptpipe run` applies unless --method-defaults),
+    chosen_on = "..."              # --set strings of the stages, and where they were chosen
 
 Errors name the file and the field, tables of an array counted from 1 (cycles[2].seed: the second cycle's).
 """
@@ -41,7 +44,8 @@ from lptpipe.training.run_dir import FINAL_MODEL
 
 RECIPES_FOLDER = "recipes"
 RECIPE_COPY = "recipe.toml"  # in the recipe's output folder: the recipe it ran
-RECIPE_KEYS = ("config", "sets", "first", "cycles", "rounds")
+RECIPE_KEYS = ("config", "sets", "first", "cycles", "rounds", "recommended")
+RECOMMENDED_KEYS = ("settings", "chosen_on")
 FIRST_KEYS = ("iterations", "batch_size", "lr_steps", "seed", "sets")
 CYCLE_KEYS = ("iterations", "lr_steps", "seed", "sets")
 CYCLE_REQUIRED = ("iterations", "lr_steps", "seed")
@@ -77,6 +81,10 @@ class Recipe:
     first: Run
     cycles: tuple[Run, ...]
     rounds: tuple[Round, ...]
+    # Stamped on the final model only; no run trains differently, so a folder the recipe trained before they were
+    # added or changed is the same recipe's, and a second command restamps its model without training anything.
+    recommended: tuple[str, ...] = field(default=(), compare=False)
+    recommended_chosen_on: str = field(default="", compare=False)
 
 
 @dataclass(frozen=True)
@@ -159,6 +167,13 @@ def _recipe(path: Path, text: str, data: Mapping[str, Any]) -> Recipe:
                                                   "before it)")
         rounds.append(Round(table["base"], tuple(_cycle(s, f"{name}.siblings[{i}]")
                                                  for i, s in enumerate(siblings, start=1))))
+    recommended = _table(data.get("recommended", {}), "recommended")
+    _check_keys(recommended, RECOMMENDED_KEYS, (), "[recommended]", "recommended.")
+    settings = _sets(recommended.get("settings", []), "recommended.settings")
+    chosen_on = recommended.get("chosen_on", "")
+    if not isinstance(chosen_on, str) or (settings and not chosen_on.strip()):
+        raise _FieldError("recommended.chosen_on", f"must say where the settings were chosen (which worlds), got "
+                                                   f"{chosen_on!r}")
     return Recipe(
         source=path,
         text=text,
@@ -168,6 +183,8 @@ def _recipe(path: Path, text: str, data: Mapping[str, Any]) -> Recipe:
         cycles=tuple(_cycle(t, f"cycles[{i}]") for i, t in enumerate(_tables(data.get("cycles", []), "cycles"),
                                                                        start=1)),
         rounds=tuple(rounds),
+        recommended=settings,
+        recommended_chosen_on=chosen_on,
     )
 
 
@@ -272,7 +289,7 @@ def model_config_reference(recipe: Recipe) -> str:
 def check_steps(recipe: Recipe, steps: tuple[Step, ...]) -> None:
     """ConfigError, naming the recipe and the step, where a run's settings make no valid run, its network cannot
     start from the model before it, or a round's members cannot be averaged: found before hours of training."""
-    from lptpipe.model.checkpoint import config_differences, weight_differences
+    from lptpipe.model.checkpoint import check_recommended_settings, config_differences, weight_differences
     from lptpipe.model.config import ModelConfig, load_model_config
     from lptpipe.overrides import apply_overrides
     from lptpipe.training.config import TrainingConfig, load_training_config
@@ -305,6 +322,10 @@ def check_steps(recipe: Recipe, steps: tuple[Step, ...]) -> None:
         except ConfigError as e:
             raise ConfigError(f"{recipe.source}: step {step.folder}: {e}") from None
         networks[step.folder] = network
+    try:
+        check_recommended_settings(recipe.recommended, stages)
+    except ConfigError as e:
+        raise ConfigError(f"{recipe.source}: recommended.settings: {e}") from None
 
 
 def _explicit(step: TrainingStep) -> dict[str, int]:
@@ -380,9 +401,21 @@ def run_recipe(recipe: Recipe, common: TrainOptions, echo: Callable[[str], None]
             else:
                 train_step(step, folder, out, config, common, echo, where)
         final = out / steps[-1].folder / FINAL_MODEL
-        copy_atomically(final, out / FINAL_MODEL)
-    echo(f"{out / FINAL_MODEL}: the recipe's model ({final})")
+        finish_model(recipe, final, out / FINAL_MODEL)
+    stamp = f", recommending {len(recipe.recommended)} test-time settings" if recipe.recommended else ""
+    echo(f"{out / FINAL_MODEL}: the recipe's model ({final}{stamp})")
     return out / FINAL_MODEL
+
+
+def finish_model(recipe: Recipe, final: Path, target: Path) -> None:
+    """`target` becomes the recipe's model: a copy of `final` carrying the recipe's recommended settings, if any
+    (lptpipe.model.checkpoint.write_recommended_settings, which gives the same bytes each time)."""
+    if not recipe.recommended:
+        copy_atomically(final, target)
+        return
+    from lptpipe.model.checkpoint import write_recommended_settings
+
+    write_recommended_settings(final, target, recipe.recommended, recipe.recommended_chosen_on)
 
 
 def train_step(step: TrainingStep, folder: Path, out: Path, config: str, common: TrainOptions,

@@ -75,9 +75,13 @@ def test_demo_with_the_shipped_model_prints_its_recorded_metrics(tmp_path):
     record = json.loads(DEFAULT_CHECKPOINT.with_suffix(".check.json").read_text())
     assert record["dataset"] == {**MINI_FIXTURE, "split": "mini_val"}
     demo = tmp_path / "demo"
-    code, out = _demo(demo, "--keyframes", MINI_FIXTURE["keyframes"], "--seed", MINI_FIXTURE["seed"])
-    assert code == 0, out
-    metrics = json.loads((demo / "metrics.json").read_text())["tracking"]["all"]
-    for key, value in record["tracking"].items():
-        assert metrics[key] == pytest.approx(value, abs=0.01), key
-    assert f"PAT {100 * metrics['PAT']:.2f}" in out
+    world = ("--keyframes", MINI_FIXTURE["keyframes"], "--seed", MINI_FIXTURE["seed"])
+    # The checkpoint's recommended settings, then the stage defaults (--method-defaults) in the same folder.
+    for extra, name, says in (((), "tracking", "settings: the checkpoint's recommended ("),
+                              (("--method-defaults",), "tracking_method_defaults", "as --method-defaults asks")):
+        code, out = _demo(demo, *world, *extra)
+        assert code == 0 and says in out, out
+        metrics = json.loads((demo / "metrics.json").read_text())["tracking"]["all"]
+        for key, value in record[name].items():
+            assert metrics[key] == pytest.approx(value, abs=0.01), (name, key)
+        assert f"PAT {100 * metrics['PAT']:.2f}" in out

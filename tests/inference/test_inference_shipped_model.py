@@ -9,10 +9,11 @@ import pytest
 from lptpipe.data.nuscenes import NuScenesReader
 from lptpipe.evaluation.evaluate import evaluate
 from lptpipe.inference.model_backend import DEFAULT_CHECKPOINT, resolve_checkpoint
-from lptpipe.model.checkpoint import load_checkpoint
-from lptpipe.pipeline.run_config import RunSettings, record_settings
+from lptpipe.model.checkpoint import load_checkpoint, read_recommended_settings
+from lptpipe.pipeline.run_config import RunSettings, record_settings, with_recommended
 from lptpipe.training.checkpointing import sha256
 from lptpipe.workdir import WorkDirPredictions, execute
+from lptpipe_stages import STAGES
 
 RECORD = DEFAULT_CHECKPOINT.with_suffix(".check.json")
 
@@ -25,6 +26,9 @@ def test_the_shipped_checkpoint_is_installed_small_and_loads_on_the_cpu():
     assert not model.training
     record = json.loads(RECORD.read_text())
     assert record["checkpoint_sha256"] == sha256(DEFAULT_CHECKPOINT)
+    # The record's figures are of the settings the checkpoint recommends now.
+    recommended = read_recommended_settings(DEFAULT_CHECKPOINT)
+    assert recommended is not None and record["recommended"] == list(recommended.settings)
 
 
 @pytest.mark.slow
@@ -35,14 +39,19 @@ def test_the_shipped_model_reproduces_its_recorded_metrics(mini_root, tmp_path):
     assert record["dataset"] == {**MINI_FIXTURE, "split": "mini_val"}
     reader = NuScenesReader(mini_root, "v1.0-mini")
     scenes = reader.split_scene_names("mini_val")
-    # No checkpoint given: the run takes the shipped one. Then the same work folder with the range-gated
-    # masks (infer and the stages after it rerun), then with the later-view vote as well (stitch reruns).
-    overrides = record["overrides"]
-    assert list(overrides) == ["tracking", "tracking_range_gate", "tracking_range_gate_vote"]
-    assert overrides["tracking"] == []
-    for name, extra in overrides.items():
+    # No checkpoint given: the run takes the shipped one, with its recommended settings as `lptpipe run` takes them;
+    # then the later-view vote as well (stitch reruns); then the stage defaults (--method-defaults), alone, with the
+    # range-gated masks (infer and the stages after it rerun), and with the vote as well.
+    runs = record["runs"]
+    assert list(runs) == ["tracking", "tracking_vote", "tracking_method_defaults", "tracking_range_gate",
+                          "tracking_range_gate_vote"]
+    assert runs["tracking"] == {"method_defaults": False, "set": []}
+    assert runs["tracking_method_defaults"] == {"method_defaults": True, "set": []}
+    for name, run in runs.items():
         settings = RunSettings(dataroot=str(mini_root), version="v1.0-mini", scenes=tuple(scenes),
-                               overrides=("infer.backend=model", *extra))
+                               overrides=("infer.backend=model", *run["set"]))
+        settings = with_recommended(settings, STAGES, run["method_defaults"])
+        assert settings.settings_source == ("method-defaults" if run["method_defaults"] else "checkpoint")
         record_settings(tmp_path / "work", settings)
         result = execute(tmp_path / "work", settings, show_progress=False)
         assert result.ok, result.summary()
