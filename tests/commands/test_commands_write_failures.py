@@ -178,7 +178,8 @@ def test_run_and_resume_on_a_read_only_work_dir_change_nothing(mini_root, work_c
     assert code == 1 and "Traceback" not in err, err
     for scene in ("scene-0103", "scene-0916"):
         assert f"  {scene}  (scene): {work_copy / scene / 'lptpipe.lock'}: cannot write: {READ_ONLY}" in err, err
-    assert "2 scene(s) with failures" in err and len(err.strip().splitlines()) == 4, err
+    # The counts, the workers and threads, "failures:" and one line per scene.
+    assert "2 scene(s) with failures" in err and len(err.strip().splitlines()) == 5, err
     mounts.unmount_all()
     assert snapshot(work_copy) == before
 
