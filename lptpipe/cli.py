@@ -41,6 +41,7 @@ def _register(name: str, command: object) -> None:
 from lptpipe.commands import average as _average  # noqa: E402
 from lptpipe.commands import demo as _demo  # noqa: E402
 from lptpipe.commands import eval as _eval  # noqa: E402
+from lptpipe.commands import render as _render  # noqa: E402
 from lptpipe.commands import resume as _resume  # noqa: E402
 from lptpipe.commands import run as _run  # noqa: E402
 from lptpipe.commands import status as _status  # noqa: E402
@@ -48,6 +49,7 @@ from lptpipe.commands import submit as _submit  # noqa: E402
 from lptpipe.commands import synth as _synth  # noqa: E402
 from lptpipe.commands import train as _train  # noqa: E402
 from lptpipe.commands import validate_submission as _validate_submission  # noqa: E402
+from lptpipe.commands import view as _view  # noqa: E402
 
 _register("demo", _demo.demo)
 _register("run", _run.run)
@@ -56,6 +58,8 @@ _register("status", _status.status)
 _register("submit", _submit.submit)
 _register("validate-submission", _validate_submission.validate_submission)
 _register("eval", _eval.eval_command)
+_register("render", _render.render)
+_register("view", _view.view)
 _register("synth", _synth.synth)
 _register("train", _train.train)
 _register("average", _average.average)

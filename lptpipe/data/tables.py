@@ -197,10 +197,13 @@ class Table:
         """'<table file>: record <token>: <problem>' (the record's position where it has no usable token)."""
         return DatasetError(self.path, f"{_label(rec, index)}: {problem}")
 
-    def check(self, records: Iterable[dict[str, Any]] | None = None, only: Iterable[str] | None = None) -> None:
-        """Every field of FIELDS (or those named in `only`) of these records (default: all) has its shape."""
+    def check(self, records: Iterable[dict[str, Any]] | None = None, only: Iterable[str] | None = None,
+              fields: Iterable[Field] | None = None) -> None:
+        """Every field of FIELDS (or those named in `only`) of these records (default: all) has its shape.
+        fields: those to check instead of FIELDS', for a table that the reader does not read (annotations.py)."""
         wanted = None if only is None else set(only)
-        fields = [f for f in FIELDS[self.name] if f.name != "token" and (wanted is None or f.name in wanted)]
+        fields = [f for f in (FIELDS[self.name] if fields is None else fields)
+                  if f.name != "token" and (wanted is None or f.name in wanted)]
         for rec in self.records if records is None else records:
             for f in fields:
                 value = rec.get(f.name, _MISSING)

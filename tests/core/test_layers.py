@@ -20,7 +20,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "lptpipe.overrides", "lptpipe.config_files", "lptpipe.device",
     ),
     ("lptpipe.geometry", "lptpipe.data", "lptpipe.taxonomy", "lptpipe.panoptic_image"),
-    ("lptpipe.model", "lptpipe.tracking", "lptpipe.evaluation", "lptpipe.submission"),
+    ("lptpipe.model", "lptpipe.tracking", "lptpipe.evaluation", "lptpipe.submission", "lptpipe.render"),
     ("lptpipe.inference",),
     ("lptpipe.training",),
     ("lptpipe.pipeline",),
