@@ -61,7 +61,7 @@ def train(
     device: Annotated[
         str,
         typer.Option(
-            "--device", help="cpu, cuda or cuda:N. Mixed precision (the protocol's amp) is used on CUDA only."
+            "--device", help="cpu, cuda or cuda:N. Mixed precision (the protocol's amp) is used on CUDA only, unless --amp bf16."
         ),
     ] = "cpu",
     resume: Annotated[
@@ -84,6 +84,15 @@ def train(
             "--workers", min=0, help="Background processes that prepare batches (0: read them in this process)."
         ),
     ] = 0,
+    amp: Annotated[
+        str | None,
+        typer.Option(
+            "--amp",
+            help="Mixed precision: bf16, fp16 or none (default: the protocol's, bf16, on CUDA only). On the CPU "
+            "--amp bf16 turns on bf16 autocast (much slower there; for checking the mixed-precision path); fp16 "
+            "is CUDA only.",
+        ),
+    ] = None,
     threads: Annotated[
         int | None,
         typer.Option(
@@ -170,6 +179,7 @@ def train(
             "--init-from": init_from is not None,
             "--init-imagenet": init_imagenet is not None,
             "--resume": resume,
+            "--amp": amp is not None,
         }
         refused = [name for name, present in given.items() if present]
         if refused:
@@ -181,6 +191,7 @@ def train(
         run_recipe(load_recipe(recipe_path(recipe)), common, echo)
         return
 
+    overrides = [*(set_ or ()), *amp_overrides(amp, device)]
     options = TrainOptions(
         out=out,
         data=data,
@@ -198,7 +209,23 @@ def train(
         checkpoint_every=checkpoint_every,
         init_imagenet=init_imagenet,
         init_from=init_from,
-        overrides=tuple(set_ or ()),
+        overrides=tuple(overrides),
         progress=show_bars(progress, quiet),
     )
     train_in_folder(options, echo)
+
+
+def amp_overrides(amp: str | None, device: str) -> list[str]:
+    """The training overrides --amp stands for: training.amp, and on the CPU training.amp_on_cpu (bf16 only)."""
+    from lptpipe.training.config import AMP_MODES
+
+    if amp is None:
+        return []
+    if amp not in AMP_MODES:
+        raise ConfigError(f"--amp {amp}: give one of {', '.join(AMP_MODES)}")
+    if not device.strip().lower().startswith("cpu"):
+        return [f"training.amp={amp}"]
+    if amp == "fp16":
+        raise ConfigError("--amp fp16 needs --device cuda: fp16 autocast with a gradient scaler is a GPU mode; on the "
+                          "CPU use --amp bf16")
+    return [f"training.amp={amp}", f"training.amp_on_cpu={'true' if amp == 'bf16' else 'false'}"]

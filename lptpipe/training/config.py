@@ -30,7 +30,7 @@ class TrainingConfig:
     lr_steps: tuple[int, ...]
     lr_gamma: float
     grad_clip_norm: float
-    amp: str  # on CUDA only: "bf16" (autocast, no scaler), "fp16" (autocast + GradScaler) or "none"
+    amp: str  # on CUDA: "bf16" (autocast, no scaler), "fp16" (autocast + GradScaler) or "none"; CPU: amp_on_cpu
     checkpoint_every: int
     normalisation_samples: int
     seed: int
@@ -41,6 +41,10 @@ class TrainingConfig:
     # The widest run of void pixels inside an instance that its mask target covers (lptpipe.model.targets.
     # fill_mask_gaps): the gaps between beams widen with the input size. Runs from before the field filled 1.
     mask_gap: int = 1
+    # The amp on the CPU too (bf16 autocast only: `lptpipe train --amp bf16 --device cpu`). Off unless asked: on a
+    # CPU without bf16 units a step is about 20 times slower; it exists so that the mixed-precision path runs where
+    # there is no GPU. Runs from before the field read it as off.
+    amp_on_cpu: bool = False
 
     def __post_init__(self) -> None:
         positive = ("iterations", "batch_size", "checkpoint_every", "normalisation_samples")
@@ -60,6 +64,11 @@ class TrainingConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ConfigError(f"training.{name} must be a non-negative integer, got {value!r}")
+        if not isinstance(self.amp_on_cpu, bool):
+            raise ConfigError(f"training.amp_on_cpu must be true or false, got {self.amp_on_cpu!r}")
+        if self.amp_on_cpu and self.amp != "bf16":
+            raise ConfigError(f"training.amp_on_cpu needs training.amp = bf16 (autocast on the CPU is bf16 only), "
+                              f"got {self.amp!r}")
         for name in AUGMENTATION_FIELDS:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"training.{name} must be true or false, got {getattr(self, name)!r}")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -82,7 +82,10 @@ def resolve_device(device: str) -> torch.device:
 
 
 def amp_dtype(training: TrainingConfig, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype: AMP on CUDA only; bf16 falls back to fp16 (with a GradScaler) where unsupported."""
+    """The autocast dtype: the protocol's AMP on CUDA, where bf16 falls back to fp16 (with a GradScaler) where
+    unsupported; on the CPU bf16 where training.amp_on_cpu asks for it (`--amp bf16`), else none."""
+    if device.type == "cpu" and training.amp_on_cpu:
+        return torch.bfloat16
     if device.type != "cuda" or training.amp == "none":
         return None
     if training.amp == "bf16" and torch.cuda.is_bf16_supported():
@@ -122,6 +125,24 @@ def _save_final(final: Path, model: torch.nn.Module, metadata: dict[str, str]) -
     from lptpipe.model.checkpoint import save_checkpoint
 
     save_checkpoint(final, model, metadata=metadata)  # atomic: temp file + rename
+
+
+# The log entries' keys that hold wall times: they differ from run to run, the rest is reproducible.
+TIMING_KEYS = ("time", "elapsed", "data_wait")
+
+
+def _timed(stream: Iterator[Any], waits: list[float]) -> Iterator[Any]:
+    """The items of `stream`, the seconds each took to arrive appended to `waits`: how long a step waited for its
+    batch (the background loader's workers are meant to make that zero)."""
+    items = iter(stream)
+    while True:
+        start = time.perf_counter()
+        try:
+            item = next(items)
+        except StopIteration:
+            return
+        waits.append(time.perf_counter() - start)
+        yield item
 
 
 def run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
@@ -259,7 +280,10 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
     session_start = time.perf_counter()
     try:
         tick = time.perf_counter()
-        stream = batches(setup.dataset, order, training.batch_size, start, training.iterations, setup.workers)
+        waits: list[float] = []
+        stream = _timed(
+            batches(setup.dataset, order, training.batch_size, start, training.iterations, setup.workers), waits
+        )
         for iteration, (images, targets) in zip(range(start, training.iterations), stream, strict=True):
             lr = schedule.lr(iteration)
             for group in optimizer.param_groups:
@@ -290,6 +314,7 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
                 "loss": total.detach().item(),
                 "grad_norm": float(grad_norm),
                 "time": round(now - tick, 4),
+                "data_wait": round(waits[-1], 4),
                 "elapsed": round(now - session_start, 3),
             }
             tick = now

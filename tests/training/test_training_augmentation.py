@@ -24,7 +24,7 @@ from lptpipe.geometry.projection import point_ranges
 from lptpipe.geometry.transforms import transform_points, yaw_mirror_transform
 from lptpipe.training.config import TrainingConfig, load_training_config
 from lptpipe.training.data import BatchPlan, SampleOrder, ViewAugmentation
-from lptpipe.training.loop import run_training
+from lptpipe.training.loop import TIMING_KEYS, run_training
 from lptpipe.training.resolve import TrainOptions, resolve
 from lptpipe.training.run_dir import read_log, read_run
 
@@ -122,7 +122,7 @@ def _some_normalisation():
 
 def test_augmented_run_trains_other_images_and_resumes_exactly(tmp_path, mini_root, tiny_config):
     def entries(run):
-        return [{k: v for k, v in e.items() if k not in ("time", "elapsed")} for e in read_log(run)]
+        return [{k: v for k, v in e.items() if k not in TIMING_KEYS} for e in read_log(run)]
 
     plain = tmp_path / "plain"
     run_training(resolve(options(plain, mini_root, tiny_config, iters=4))[0], resume=False)

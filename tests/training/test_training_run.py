@@ -29,7 +29,7 @@ from lptpipe.model.checkpoint import load_checkpoint, read_checkpoint_metadata
 from lptpipe.model.config import BackboneConfig, HTCConfig, ModelConfig, RPNConfig, SemanticHeadConfig
 from lptpipe.training.config import load_training_config
 from lptpipe.training.data import TripletDataset
-from lptpipe.training.loop import find_backbone, run_training
+from lptpipe.training.loop import TIMING_KEYS, find_backbone, run_training
 from lptpipe.training.resolve import TrainOptions, resolve
 from lptpipe.training.run_dir import read_log, read_run
 
@@ -183,8 +183,8 @@ def test_killed_run_resumes_where_it_stopped_and_matches_an_uninterrupted_one(tm
     ours, theirs = read_log(killed), read_log(reference)
     assert [e["iteration"] for e in ours] == list(range(iters))
     for a, b in zip(ours, theirs, strict=True):
-        assert {k: v for k, v in a.items() if k not in ("time", "elapsed")} == {
-            k: v for k, v in b.items() if k not in ("time", "elapsed")
+        assert {k: v for k, v in a.items() if k not in TIMING_KEYS} == {
+            k: v for k, v in b.items() if k not in TIMING_KEYS
         }
     final_a, final_b = load_file(str(killed / "model.safetensors")), load_file(str(reference / "model.safetensors"))
     assert final_a.keys() == final_b.keys()
@@ -229,8 +229,8 @@ def test_resume_may_change_the_schedule_ahead_but_never_behind(tmp_path, mini_ro
     ours, theirs = read_log(run), read_log(reference)
     assert [e["iteration"] for e in ours] == list(range(10))
     for a, b in zip(ours, theirs, strict=True):
-        assert {k: v for k, v in a.items() if k not in ("time", "elapsed")} == {
-            k: v for k, v in b.items() if k not in ("time", "elapsed")
+        assert {k: v for k, v in a.items() if k not in TIMING_KEYS} == {
+            k: v for k, v in b.items() if k not in TIMING_KEYS
         }
     final_a, final_b = load_file(str(run / "model.safetensors")), load_file(str(reference / "model.safetensors"))
     assert all(torch.equal(final_a[k], final_b[k]) for k in final_a)
@@ -267,7 +267,7 @@ def test_background_workers_give_the_same_batches_and_losses(tmp_path, mini_root
     runs = {}
     for workers in (0, 1):
         setup, _ = resolve(options(tmp_path / f"w{workers}", mini_root, tiny_config, iters=3, workers=workers))
-        runs[workers] = [{k: v for k, v in e.items() if k not in ("time", "elapsed")}
+        runs[workers] = [{k: v for k, v in e.items() if k not in TIMING_KEYS}
                          for e in run_training(setup, resume=False).entries]
     assert runs[0] == runs[1]
 
