@@ -23,6 +23,10 @@ logit of the mean of its stages' sigmoids, docs/method.md, "Instance head").
    stuff class makes it that stuff segment; a stuff class with fewer such pixels than min_stuff_area becomes
    void. min_stuff_area is given for reference_size and scales with the image area (4096 px at 256 x 4096, the
    EfficientLPS setting); reference_size None makes it an absolute pixel count.
+
+forward() does steps 1-4 for every detection at once (lptpipe.model.mask_paste) and steps 3 and 5, which depend on
+the order, in one numba pass; box_pixel_range, paste_mask_logits and paste_mask are the one-detection definitions
+it is tested against (tests/model/reference_fusion.py).
 """
 
 from __future__ import annotations
