@@ -129,3 +129,28 @@ def mini_samples(mini_scene) -> list[tuple[np.ndarray, object]]:
 
     params = ProjectionParams.from_mapping(load_stage_defaults()["project"])
     return [triplet_sample(mini_scene, t, params) for t in range(len(mini_scene.keyframes))]
+
+
+@pytest.fixture(scope="session")
+def oracle_work(mini_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished oracle run of scene-0103 of mini_root, shared: tests that change it work on a copy."""
+    work = tmp_path_factory.mktemp("oracle-0103") / "work"
+    code, output = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--scene", "scene-0103", "--work", work,
+                       "--backend", "oracle", "--quiet")
+    assert code == 0, output
+    return work
+
+
+@pytest.fixture(scope="session")
+def truth_frames(mini_scene) -> list:
+    """Every keyframe of scene-0103 as render loads it (lptpipe.commands.render.load_frame), its ground truth as the
+    prediction: each frame's pred and gt are arrays of their own."""
+    from lptpipe.commands.render import load_frame
+    from lptpipe.taxonomy import load_taxonomy
+
+    taxonomy = load_taxonomy()
+    frames = []
+    for scan in mini_scene.keyframes:
+        truth = taxonomy.general_label_to_challenge_label(scan.load_panoptic())
+        frames.append(load_frame(scan, truth, with_gt=True))
+    return frames

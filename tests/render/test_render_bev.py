@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from lptpipe.render.bev import BevGrid, bev_image, ego_points, label_centroids, rasterise
 from lptpipe.render.frames import FrameData, label_panel, prepare_scene, track_colours
@@ -17,21 +16,8 @@ from lptpipe.render.palette import (
     colour_table,
     neighbour_pairs,
 )
-from lptpipe.taxonomy import load_taxonomy
 
 GRID = BevGrid(50.0, 400)
-
-
-@pytest.fixture(scope="module")
-def truth_frames(mini_scene) -> list[FrameData]:
-    """Every keyframe of scene-0103, the prediction equal to the ground truth."""
-    tax = load_taxonomy()
-    frames = []
-    for scan in mini_scene.keyframes:
-        cloud = scan.load_points()
-        gt = tax.general_label_to_challenge_label(scan.load_panoptic(cloud.num_points))[cloud.valid]
-        frames.append(FrameData(ego_points(cloud.points[cloud.valid], scan.sensor_to_ego), gt, gt))
-    return frames
 
 
 def test_the_ego_is_at_the_centre_heading_up(mini_scene) -> None:

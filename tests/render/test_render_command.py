@@ -19,12 +19,8 @@ KEYFRAMES = 5
 
 
 @pytest.fixture(scope="module")
-def work(mini_root, tmp_path_factory) -> Path:
-    work = tmp_path_factory.mktemp("render") / "work"
-    code, output = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--scene", SCENE, "--work", work,
-                       "--backend", "oracle", "--quiet")
-    assert code == 0, output
-    return work
+def work(oracle_work: Path) -> Path:
+    return oracle_work
 
 
 def _render(work: Path, out: Path, *extra: object) -> tuple[int, str]:

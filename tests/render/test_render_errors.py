@@ -6,27 +6,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lptpipe.render.bev import BevGrid, ego_points
+from lptpipe.render.bev import BevGrid
 from lptpipe.render.compose import CAPTION_HEIGHT, GAP, TITLE_HEIGHT
 from lptpipe.render.frame_errors import CORRECT, ID_SWITCH, MISSED, NOT_SCORED, WRONG_CLASS
 from lptpipe.render.frames import ERROR_COLOURS, FrameData, prepare_scene, render_frame, scene_errors
 from lptpipe.render.labels import track_mask
 from lptpipe.render.matching import covered_instances, match_instances
 from lptpipe.render.palette import UNMATCHED
-from lptpipe.taxonomy import load_taxonomy
 
 GRID = BevGrid(50.0, 320)
 
 
 @pytest.fixture(scope="module")
-def truth(mini_scene) -> list[FrameData]:
-    tax = load_taxonomy()
-    frames = []
-    for scan in mini_scene.keyframes:
-        cloud = scan.load_points()
-        gt = tax.general_label_to_challenge_label(scan.load_panoptic(cloud.num_points))[cloud.valid]
-        frames.append(FrameData(ego_points(cloud.points[cloud.valid], scan.sensor_to_ego), gt.copy(), gt))
-    return frames
+def truth(truth_frames) -> list[FrameData]:
+    return truth_frames
 
 
 def _car_in_every_frame(frames: list[FrameData], nearest: int = 0) -> int:

@@ -24,12 +24,8 @@ SCENE = "scene-0103"
 
 
 @pytest.fixture(scope="module")
-def work(mini_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    work = tmp_path_factory.mktemp("view") / "work"
-    code, out = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--scene", SCENE, "--work", work,
-                    "--backend", "oracle", "--quiet")
-    assert code == 0, out
-    return work
+def work(oracle_work: Path) -> Path:
+    return oracle_work
 
 
 @pytest.fixture(scope="module")
