@@ -61,7 +61,8 @@ def train(
     device: Annotated[
         str,
         typer.Option(
-            "--device", help="cpu, cuda or cuda:N. Mixed precision (the protocol's amp) is used on CUDA only, unless --amp bf16."
+            "--device",
+            help="cpu, cuda or cuda:N. Mixed precision (the protocol's amp) is used on CUDA only, unless --amp bf16.",
         ),
     ] = "cpu",
     resume: Annotated[
