@@ -25,6 +25,7 @@ from lptpipe.model.fusion import PanopticFusion, PanopticFusionResult
 from lptpipe.model.htc import HybridTaskCascade, build_htc
 from lptpipe.model.matcher import MaxIoUMatcher
 from lptpipe.model.normalisation import Normalisation
+from lptpipe.model.range_guided_conv import RangeGuidedDepthwiseConv
 from lptpipe.model.rpn import RegionProposalNetwork, RPNHead
 from lptpipe.model.sampler import RandomSampler
 from lptpipe.model.semantic_loss import semantic_ohem_loss
@@ -92,6 +93,17 @@ class EfficientLPT(nn.Module):
         self.normalisation = normalisation
         self.semantic_ohem_fraction = float(semantic_ohem_fraction)
         self.semantic_loss_weight = float(semantic_loss_weight)
+        self.per_triplet = False
+
+    def set_per_triplet(self, on: bool) -> None:
+        """Train image by image (training.per_triplet): each image's hard pixels, offset normalisation, anchor and
+        RoI draws (from its target's draw_seed) and loss normalisation are its own and the batch's loss is the mean
+        of its images', so that a batch split over processes or micro-batches gives the gradient of the whole.
+        Off, the batch is one pool for all of them (the runs from before the option). Inference is unchanged."""
+        self.per_triplet = bool(on)
+        for module in self.modules():
+            if isinstance(module, RangeGuidedDepthwiseConv):
+                module.per_image_in_training = self.per_triplet
 
     @property
     def input_size(self) -> tuple[int, int]:
@@ -175,13 +187,23 @@ class EfficientLPT(nn.Module):
         instances = [
             {k: v.to(device) for k, v in t.instance_targets().items()} for t in targets
         ]
+        generators = None
+        if self.per_triplet:
+            unseeded = [i for i, t in enumerate(targets) if t.draw_seed is None]
+            if unseeded:
+                raise ValueError(f"image-wise training (per_triplet) needs every target's draw_seed; targets "
+                                 f"{unseeded} have none")
+            generators = [torch.Generator().manual_seed(int(t.draw_seed)) for t in targets]
         losses = {
             "loss_semantic": self.semantic_loss_weight
-            * semantic_ohem_loss(dense.semantic_logits, semantic, top_fraction=self.semantic_ohem_fraction)
+            * semantic_ohem_loss(dense.semantic_logits, semantic, top_fraction=self.semantic_ohem_fraction,
+                                 per_image=self.per_triplet)
         }
-        proposals, rpn_losses = self.rpn(dense.pyramid, image_size, instances)
+        proposals, rpn_losses = self.rpn(dense.pyramid, image_size, instances, generators)
         losses.update(rpn_losses)
-        losses.update(self.roi_heads(dense.pyramid, proposals, dense.semantic_feature, image_size, instances))
+        losses.update(
+            self.roi_heads(dense.pyramid, proposals, dense.semantic_feature, image_size, instances, generators)
+        )
         return losses
 
     def fusion_result(

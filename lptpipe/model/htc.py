@@ -89,6 +89,15 @@ def mask_targets(
     return (crops[:, 0] >= 0.5).to(torch.float32)
 
 
+def _image_mean(losses: list[torch.Tensor]) -> torch.Tensor:
+    """The mean of the images' losses (image-wise training): every image weighs the same, whatever its RoIs."""
+    return torch.stack(losses).mean()
+
+
+def _box_sum(deltas: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    return F.smooth_l1_loss(deltas, targets, beta=1.0, reduction="sum") + 0.0 * deltas.sum()
+
+
 class HybridTaskCascade(nn.Module):
     """The cascade of box and mask heads (module docstring for the algorithm).
 
@@ -177,7 +186,12 @@ class HybridTaskCascade(nn.Module):
         semantic_feature: torch.Tensor | None,
         image_size: Sequence[int],
         targets: Sequence[Mapping[str, torch.Tensor]] | None = None,
+        generators: Sequence[torch.Generator] | None = None,
     ) -> dict[str, torch.Tensor] | list[dict[str, torch.Tensor]]:
+        """Training: the losses of `targets`; evaluation: the detections of each image. generators, one per image,
+        make the losses image-wise (each image's RoIs drawn from its own generator, its losses normalised by its
+        own counts, the batch's the mean of its images': training.per_triplet); without them the sampler draws
+        from self.generator and the losses are normalised over the batch's RoIs."""
         levels = as_feature_list(features, len(self.box_roi_align.strides))
         image_size = (int(image_size[0]), int(image_size[1]))
         batch = levels[0].shape[0]
@@ -191,7 +205,9 @@ class HybridTaskCascade(nn.Module):
         proposals = [p.detach().to(box_dtype(levels[0].dtype)) for p in proposals]
         if self.training:
             _check_targets(targets, batch, image_size)
-            return self._losses(levels, proposals, projected, image_size, targets)
+            if generators is not None and len(generators) != batch:
+                raise ValueError(f"{len(generators)} generators for a batch of {batch} images")
+            return self._losses(levels, proposals, projected, image_size, targets, generators)
         return self._detect(levels, proposals, projected, image_size)
 
     # Shared pieces -------------------------------------------------------------------------------------------
@@ -214,10 +230,12 @@ class HybridTaskCascade(nn.Module):
 
     # Training ------------------------------------------------------------------------------------------------
 
-    def _sample(self, stage: int, proposals: torch.Tensor, gt_boxes: torch.Tensor) -> _Sample:
+    def _sample(
+        self, stage: int, proposals: torch.Tensor, gt_boxes: torch.Tensor, generator: torch.Generator | None
+    ) -> _Sample:
         candidates, is_gt = add_gt_to_proposals(proposals, gt_boxes)
         assigned = self.matchers[stage](box_iou(gt_boxes, candidates))
-        positives, negatives = self.sampler(assigned, self.generator)
+        positives, negatives = self.sampler(assigned, generator if generator is not None else self.generator)
         chosen = torch.cat((positives, negatives))
         return _Sample(candidates[chosen], positives.shape[0], assigned[positives], is_gt[chosen])
 
@@ -250,18 +268,23 @@ class HybridTaskCascade(nn.Module):
         projected: torch.Tensor | None,
         image_size: tuple[int, int],
         targets: Sequence[Mapping[str, torch.Tensor]],
+        generators: Sequence[torch.Generator] | None = None,
     ) -> dict[str, torch.Tensor]:
         gt_boxes = [t["boxes"].to(box_dtype(levels[0].dtype)) for t in targets]
         gt_labels = [t["labels"].long() for t in targets]
         gt_masks = [t["masks"] for t in targets]
-        if all(b.shape[0] == 0 for b in gt_boxes):
+        image_wise = generators is not None
+        draws = list(generators) if image_wise else [None] * len(targets)
+        # Image-wise, an image without ground truth still teaches the background (its RoIs are negatives), so that
+        # its loss does not depend on what shares its batch.
+        if not image_wise and all(b.shape[0] == 0 for b in gt_boxes):
             return self._zero_losses(levels, projected)
         if any(bool(((lab < 0) | (lab >= self.num_classes)).any()) for lab in gt_labels):
             raise ValueError(f"target labels must be thing indices 0..{self.num_classes - 1}")
         losses: dict[str, torch.Tensor] = {}
         for stage, weight in enumerate(self.stage_loss_weights):
             name = f"loss_s{stage + 1}"
-            samples = [self._sample(stage, p, g) for p, g in zip(proposals, gt_boxes, strict=True)]
+            samples = [self._sample(stage, p, g, d) for p, g, d in zip(proposals, gt_boxes, draws, strict=True)]
             rois = boxes_to_rois([s.boxes for s in samples])
             class_logits, deltas = self._box_forward(stage, levels, projected, rois)
 
@@ -278,15 +301,28 @@ class HybridTaskCascade(nn.Module):
                 positive.append(flags)
             labels = torch.cat(labels)
             positive = torch.cat(positive)
-            losses[f"{name}_cls"] = weight * F.cross_entropy(class_logits, labels)
-            box_sum = F.smooth_l1_loss(deltas[positive], torch.cat(box_targets), beta=1.0, reduction="sum")
-            losses[f"{name}_box"] = weight * box_sum / max(rois.shape[0], 1)
+            if image_wise:
+                counts = [sample.boxes.shape[0] for sample in samples]
+                losses[f"{name}_cls"] = weight * _image_mean(
+                    [F.cross_entropy(c, y) if y.numel() else 0.0 * c.sum()
+                     for c, y in zip(class_logits.split(counts), labels.split(counts), strict=True)]
+                )
+                losses[f"{name}_box"] = weight * _image_mean(
+                    [_box_sum(d[f], t) / max(d.shape[0], 1)
+                     for d, f, t in zip(deltas.split(counts), positive.split(counts), box_targets, strict=True)]
+                )
+            else:
+                losses[f"{name}_cls"] = weight * F.cross_entropy(class_logits, labels)
+                box_sum = F.smooth_l1_loss(deltas[positive], torch.cat(box_targets), beta=1.0, reduction="sum")
+                losses[f"{name}_box"] = weight * box_sum / max(rois.shape[0], 1)
 
             with torch.no_grad():
                 refined = self.box_coders[stage].decode(rois[:, 1:], deltas.detach(), image_size)
                 refined = refined.split([s.boxes.shape[0] for s in samples])
                 proposals = [r[~s.is_gt] for r, s in zip(refined, samples, strict=True)]
-                mask_samples = [self._sample(stage, p, g) for p, g in zip(proposals, gt_boxes, strict=True)]
+                mask_samples = [
+                    self._sample(stage, p, g, d) for p, g, d in zip(proposals, gt_boxes, draws, strict=True)
+                ]
 
             mask_rois = boxes_to_rois([s.boxes[: s.num_pos] for s in mask_samples])
             mask_features = self._mask_features(levels, projected, mask_rois)
@@ -300,7 +336,14 @@ class HybridTaskCascade(nn.Module):
                 losses[f"{name}_mask"] = 0.0 * mask_logits.sum()
             else:
                 picked = mask_logits[torch.arange(pos_labels.shape[0], device=pos_labels.device), pos_labels]
-                losses[f"{name}_mask"] = weight * F.binary_cross_entropy_with_logits(picked, target_masks)
+                if image_wise:
+                    counts = [sample.num_pos for sample in mask_samples]
+                    losses[f"{name}_mask"] = weight * _image_mean(
+                        [F.binary_cross_entropy_with_logits(p, t) if p.shape[0] else 0.0 * mask_logits.sum()
+                         for p, t in zip(picked.split(counts), target_masks.split(counts), strict=True)]
+                    )
+                else:
+                    losses[f"{name}_mask"] = weight * F.binary_cross_entropy_with_logits(picked, target_masks)
         return losses
 
     # Inference -----------------------------------------------------------------------------------------------

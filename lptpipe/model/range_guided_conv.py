@@ -3,8 +3,9 @@ per-axis dilation predicted from the Range Encoder Network.
 
 Tap (dy, dx) in {-1, 0, 1}^2 of pixel (row, col) reads the input at (row + dy * (1 + d_y), col + dx * (1 + d_x)),
 with bilinear interpolation and zeros outside the image. d_x and d_y are the two channels of an offset map,
-min-max normalised to [0, max_dilation]: over the whole batch in training, as the released code does, and over
-each image in evaluation mode, where the released code tests one image at a time; so a prediction does not
+min-max normalised to [0, max_dilation]: over the whole batch in training, as the released code does (or over each
+image, per_image_in_training, so that a batch split over processes trains as the whole: training.per_triplet), and
+over each image in evaluation mode, where the released code tests one image at a time; so a prediction does not
 depend on what else shares its batch (infer.batch_size, the flip test's second view). The released code does
 the sampling with flattened-index arithmetic whose row indexing is skewed; this is the intended behaviour,
 built on grid_sample.
@@ -71,17 +72,20 @@ def range_guided_depthwise_conv(x: torch.Tensor, weight: torch.Tensor, dilation:
 
 class RangeGuidedDepthwiseConv(nn.Module):
     """Learnable (C, 1, 3, 3) kernel, no bias; forward(x, offsets) with raw (B, 2, H, W) offsets at x's size,
-    normalised over the batch in training and over each image in evaluation mode."""
+    normalised over the batch in training (over each image with per_image_in_training) and over each image in
+    evaluation mode."""
 
     def __init__(self, channels: int, max_dilation: float) -> None:
         super().__init__()
         self.channels = channels
         self.max_dilation = max_dilation
+        self.per_image_in_training = False
         self.weight = nn.Parameter(torch.empty(channels, 1, 3, 3))
         nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
 
     def forward(self, x: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-        dilation = normalise_offsets(offsets, self.max_dilation, per_image=not self.training)
+        per_image = self.per_image_in_training or not self.training
+        dilation = normalise_offsets(offsets, self.max_dilation, per_image=per_image)
         return range_guided_depthwise_conv(x, self.weight, dilation)
 
     def extra_repr(self) -> str:

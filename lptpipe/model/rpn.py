@@ -125,7 +125,12 @@ class RegionProposalNetwork(nn.Module):
         features: Sequence[torch.Tensor] | Mapping[str, torch.Tensor],
         image_size: Sequence[int],
         targets: Sequence[Mapping[str, torch.Tensor]] | None = None,
+        generators: Sequence[torch.Generator] | None = None,
     ) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
+        """Proposals per image, and in training the losses of `targets`. generators, one per image, make the
+        losses image-wise: each image's sample drawn from its own generator and its losses normalised by its own
+        sample, the batch's the mean of its images' (training.per_triplet); without them the sampler draws from
+        self.generator and the losses are normalised over the batch."""
         levels = as_feature_list(features, len(self.anchor_generator.strides))
         batch = levels[0].shape[0]
         objectness, deltas = self.head(levels)
@@ -141,7 +146,12 @@ class RegionProposalNetwork(nn.Module):
         losses: dict[str, torch.Tensor] = {}
         if self.training:
             _check_targets(targets, batch)
-            losses = self._losses(torch.cat(anchors), torch.cat(objectness, 1), torch.cat(deltas, 1), targets)
+            if generators is None:
+                losses = self._losses(torch.cat(anchors), torch.cat(objectness, 1), torch.cat(deltas, 1), targets)
+            else:
+                losses = self._image_losses(
+                    torch.cat(anchors), torch.cat(objectness, 1), torch.cat(deltas, 1), targets, generators
+                )
         return proposals, losses
 
     def _proposals(
@@ -209,6 +219,37 @@ class RegionProposalNetwork(nn.Module):
             num_sampled += sampled.shape[0]
         normaliser = max(num_sampled, 1)
         return {"loss_rpn_cls": cls_loss / normaliser, "loss_rpn_box": box_loss / normaliser}
+
+    def _image_losses(
+        self,
+        anchors: torch.Tensor,
+        objectness: torch.Tensor,
+        deltas: torch.Tensor,
+        targets: Sequence[Mapping[str, torch.Tensor]],
+        generators: Sequence[torch.Generator],
+    ) -> dict[str, torch.Tensor]:
+        if len(generators) != len(targets):
+            raise ValueError(f"{len(generators)} generators for {len(targets)} images")
+        cls_losses, box_losses = [], []
+        for image, (target, generator) in enumerate(zip(targets, generators, strict=True)):
+            gt_boxes = target["boxes"].to(anchors)
+            # An image without ground truth still teaches the background: all its anchors are negatives.
+            assigned = self.matcher(box_iou(gt_boxes, anchors))
+            positives, negatives = self.sampler(assigned, generator)
+            sampled = torch.cat((positives, negatives))
+            labels = torch.zeros(sampled.shape[0], dtype=objectness.dtype, device=objectness.device)
+            labels[: positives.shape[0]] = 1.0
+            normaliser = max(sampled.shape[0], 1)
+            cls_sum = F.binary_cross_entropy_with_logits(objectness[image, sampled], labels, reduction="sum")
+            box_sum = 0.0 * deltas[image].sum()  # tied to the outputs: the loss has a graph with no positives too
+            if positives.numel() > 0:
+                box_targets = self.box_coder.encode(anchors[positives], gt_boxes[assigned[positives]])
+                box_sum = box_sum + F.smooth_l1_loss(
+                    deltas[image, positives], box_targets, beta=self.smooth_l1_beta, reduction="sum"
+                )
+            cls_losses.append(cls_sum / normaliser)
+            box_losses.append(box_sum / normaliser)
+        return {"loss_rpn_cls": torch.stack(cls_losses).mean(), "loss_rpn_box": torch.stack(box_losses).mean()}
 
 
 def build_rpn(

@@ -22,12 +22,15 @@ NUM_SEMANTIC_CLASSES = len(THING_CLASSES) + len(STUFF_CLASSES)
 
 @dataclass
 class TrainingTarget:
-    """semantic (h, w) int64 channel ids 0..15 or 255; boxes (K, 4) float32; labels (K,) int64; masks (K, h, w)."""
+    """semantic (h, w) int64 channel ids 0..15 or 255; boxes (K, 4) float32; labels (K,) int64; masks (K, h, w);
+    draw_seed: the seed of the sample's own random draws (anchor and RoI sampling) in image-wise training
+    (EfficientLPT.per_triplet), None where the draws come from the model's generator."""
 
     semantic: torch.Tensor
     boxes: torch.Tensor
     labels: torch.Tensor
     masks: torch.Tensor
+    draw_seed: int | None = None
 
     @property
     def num_instances(self) -> int:
@@ -39,6 +42,7 @@ class TrainingTarget:
             boxes=self.boxes.to(device),
             labels=self.labels.to(device),
             masks=self.masks.to(device),
+            draw_seed=self.draw_seed,
         )
 
     def instance_targets(self) -> dict[str, torch.Tensor]:
