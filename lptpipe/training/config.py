@@ -45,9 +45,23 @@ class TrainingConfig:
     # CPU without bf16 units a step is about 20 times slower; it exists so that the mixed-precision path runs where
     # there is no GPU. Runs from before the field read it as off.
     amp_on_cpu: bool = False
+    # Micro-batches each process runs before the optimiser step: the per-device micro-batch is batch_size /
+    # (processes x accumulate). It trades memory for time; batch norm sees the micro-batch (of every process
+    # together, synchronised), so it is part of what the run computes. Runs from before the field read 1.
+    accumulate: int = 1
+    # Train image by image (EfficientLPT.set_per_triplet): the losses, hard pixels, offset normalisation and the
+    # anchor and RoI draws of each triplet are its own (the draws seeded by the seed and the triplet's stream
+    # position), the batch's loss their mean, so the model does not depend on how the batch is split across
+    # processes and micro-batches. The protocol tables turn it on; runs from before the field (the shipped model's
+    # recipe among them) read it as off: a batch is one pool, and they train on one process.
+    per_triplet: bool = False
+    # Batch norm in evaluation mode: its running statistics are used and kept, its scale and shift still learn.
+    # For micro-batches too small for batch statistics (e.g. fine-tuning --init-from with accumulate); not the
+    # paper's. Runs from before the field read it as off.
+    freeze_batchnorm: bool = False
 
     def __post_init__(self) -> None:
-        positive = ("iterations", "batch_size", "checkpoint_every", "normalisation_samples")
+        positive = ("iterations", "batch_size", "checkpoint_every", "normalisation_samples", "accumulate")
         for name in positive:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -64,8 +78,9 @@ class TrainingConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ConfigError(f"training.{name} must be a non-negative integer, got {value!r}")
-        if not isinstance(self.amp_on_cpu, bool):
-            raise ConfigError(f"training.amp_on_cpu must be true or false, got {self.amp_on_cpu!r}")
+        for name in ("amp_on_cpu", "per_triplet", "freeze_batchnorm"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"training.{name} must be true or false, got {getattr(self, name)!r}")
         if self.amp_on_cpu and self.amp != "bf16":
             raise ConfigError(f"training.amp_on_cpu needs training.amp = bf16 (autocast on the CPU is bf16 only), "
                               f"got {self.amp!r}")
@@ -73,6 +88,23 @@ class TrainingConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"training.{name} must be true or false, got {getattr(self, name)!r}")
         self.schedule()  # validates the schedule fields
+
+    def micro_batch(self, processes: int) -> int:
+        """Triplets per process and micro-batch; ConfigError with the numbers where the batch does not split."""
+        parts = processes * self.accumulate
+        if self.batch_size % parts:
+            raise ConfigError(
+                f"a batch of {self.batch_size} triplets does not split into {processes} process(es) x "
+                f"{self.accumulate} micro-batch(es) ({self.batch_size} / {parts} is not a whole number): choose "
+                f"--batch-size, --nproc and --accumulate so that processes x accumulate divides the batch"
+            )
+        if (processes > 1 or self.accumulate > 1) and not self.per_triplet:
+            raise ConfigError(
+                "this run pools the triplets of a batch in its losses (training.per_triplet = false, as runs from "
+                "before the option do), so its batch cannot be split over processes or micro-batches: train it "
+                "on one process with accumulate 1, or start a run with training.per_triplet = true"
+            )
+        return self.batch_size // parts
 
     def schedule(self) -> LearningRateSchedule:
         return LearningRateSchedule(

@@ -30,6 +30,8 @@ from lptpipe.training.sample import triplet_sample
 SPLITS_WITHOUT_GROUND_TRUTH = ("test",)
 # Keeps the augmentation's random stream apart from the sample order's (default_rng([seed, epoch])).
 AUGMENTATION_STREAM = 0x61756776
+# And the image-wise training's anchor and RoI draws apart from both.
+DRAW_STREAM = 0x64726177
 
 
 @dataclass(frozen=True, order=True)
@@ -107,24 +109,49 @@ class ViewAugmentation:
         return yaw_mirror_transform(heading if self.yaw else 0.0, flip and self.mirror)
 
 
+def draw_seed(seed: int, position: int) -> int:
+    """The seed of the anchor and RoI draws of the sample at stream `position` (image-wise training): the same
+    whichever process and micro-batch the sample falls to."""
+    return int(np.random.default_rng([seed, DRAW_STREAM, position]).integers(0, 2**63 - 1))
+
+
+@dataclass(frozen=True)
+class BatchShare:
+    """Which part of each batch a process reads: its rank's slice of the batch (ranks in order), in `accumulate`
+    micro-batches. One process with accumulate 1 reads whole batches."""
+
+    rank: int = 0
+    world_size: int = 1
+    accumulate: int = 1
+
+    def micro_batches(self, batch: list[tuple[int, int]]) -> list[list[tuple[int, int]]]:
+        size = len(batch) // (self.world_size * self.accumulate)
+        mine = batch[self.rank * size * self.accumulate : (self.rank + 1) * size * self.accumulate]
+        return [mine[k * size : (k + 1) * size] for k in range(self.accumulate)]
+
+
 class BatchPlan(torch.utils.data.Sampler):
     """The batches of iterations start .. stop-1, as lists of (sample index, stream position) (a DataLoader
-    batch_sampler): the position draws the sample's augmentation."""
+    batch_sampler): the position draws the sample's augmentation. With a BatchShare, this process's micro-batches
+    of each iteration instead, `share.accumulate` items per iteration."""
 
-    def __init__(self, order: SampleOrder, batch_size: int, start: int, stop: int) -> None:
+    def __init__(
+        self, order: SampleOrder, batch_size: int, start: int, stop: int, share: BatchShare | None = None
+    ) -> None:
         self.order = order
         self.batch_size = batch_size
         self.start = start
         self.stop = stop
+        self.share = share if share is not None else BatchShare()
 
     def __iter__(self) -> Iterator[list[tuple[int, int]]]:
         for iteration in range(self.start, self.stop):
             first = iteration * self.batch_size
             indices = self.order.batch(iteration, self.batch_size)
-            yield [(index, first + k) for k, index in enumerate(indices)]
+            yield from self.share.micro_batches([(index, first + k) for k, index in enumerate(indices)])
 
     def __len__(self) -> int:
-        return max(0, self.stop - self.start)
+        return max(0, self.stop - self.start) * self.share.accumulate
 
 
 class TripletDataset(torch.utils.data.Dataset):
@@ -145,6 +172,7 @@ class TripletDataset(torch.utils.data.Dataset):
         normalisation=None,
         augmentation: ViewAugmentation | None = None,
         mask_gap: int = 1,
+        draw_seeds: int | None = None,
     ) -> None:
         self.reader = reader
         self.keys = list(keys)
@@ -154,6 +182,7 @@ class TripletDataset(torch.utils.data.Dataset):
         self.normalisation = normalisation
         self.augmentation = augmentation
         self.mask_gap = mask_gap
+        self.draw_seeds = draw_seeds  # the seed whose draw_seed(seed, position) each target carries; None: none
         self._scenes: dict[str, Scene] = {}
 
     def __len__(self) -> int:
@@ -187,7 +216,10 @@ class TripletDataset(torch.utils.data.Dataset):
         native, panoptic = self.triplet(index, view)
         image = prepare_image(native, self.normalisation, self.input_size)
         semantic, instance = resize_panoptic(panoptic, self.input_size)
-        return image, build_target(semantic, instance, mask_gap=self.mask_gap)
+        target = build_target(semantic, instance, mask_gap=self.mask_gap)
+        if self.draw_seeds is not None and position is not None:
+            target.draw_seed = draw_seed(self.draw_seeds, position)
+        return image, target
 
 
 def collate(batch: list) -> tuple[torch.Tensor, list]:
@@ -202,15 +234,22 @@ def _worker_init(_worker_id: int) -> None:
 
 
 def batches(
-    dataset: TripletDataset, order: SampleOrder, batch_size: int, start: int, stop: int, workers: int = 0
+    dataset: TripletDataset,
+    order: SampleOrder,
+    batch_size: int,
+    start: int,
+    stop: int,
+    workers: int = 0,
+    share: BatchShare | None = None,
 ) -> Iterator[tuple[torch.Tensor, list]]:
-    """(images (B, 5, h, w), targets) of iterations start .. stop-1, in order.
+    """(images (B, 5, h, w), targets) of iterations start .. stop-1, in order; with a share, this process's
+    micro-batches of each iteration, share.accumulate of them per iteration.
 
     workers=0 reads in this process. With workers, a torch DataLoader reads ahead; it gets its own
     generator so that creating it draws nothing from the global RNG, which the training step uses
     (RPN / RoI sampling) and a resumed run restores.
     """
-    plan = BatchPlan(order, batch_size, start, stop)
+    plan = BatchPlan(order, batch_size, start, stop, share)
     if workers == 0:
         for draws in plan:
             yield collate([dataset[draw] for draw in draws])

@@ -72,7 +72,7 @@ def test_the_shipped_recipe_is_the_one_of_train_default_sh() -> None:
         return Run(iterations=iterations, lr_steps=steps, seed=seed, sets=sets)
 
     expected = Recipe(
-        source=Path(), text="", config="efficientlpt-lite", sets=(),
+        source=Path(), text="", config="efficientlpt-lite", sets=("training.per_triplet=false",),
         first=Run(iterations=2500, lr_steps=(1600, 2200), seed=0, batch_size=4),
         cycles=(
             cycle(1800, (1150, 1580), 1), cycle(1800, (1150, 1580), 2), cycle(1200, (770, 1055), 3),
@@ -100,7 +100,7 @@ def test_the_shipped_recipe_is_the_one_of_train_default_sh() -> None:
     assert steps[-1] == MeanStep("13-round2-mean", ("12-round1-mean", "13-round2-sibling1", "13-round2-sibling2",
                                                     "13-round2-sibling3"))
     assert [s.start_from for s in steps[14:17]] == ["12-round1-mean"] * 3
-    assert steps[6].overrides == ("training.lr_steps=[960,1320]", POS)
+    assert steps[6].overrides == ("training.per_triplet=false", "training.lr_steps=[960,1320]", POS)
 
 
 @pytest.mark.parametrize(
