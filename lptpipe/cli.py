@@ -10,6 +10,7 @@ Command modules import heavy libraries (torch, numba code) inside their function
 from __future__ import annotations
 
 import inspect
+import os
 import sys
 
 import typer
@@ -69,10 +70,12 @@ def main() -> None:
     try:
         app()
     except LptpipeError as e:
+        _tell_the_launcher(e)
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
         sys.exit(2)
     except OSError as e:
         # A folder made read-only, a full disk, a quota: the file and the cause, as lptpipe's own errors say them.
+        _tell_the_launcher(describe_os_error(e))
         typer.secho(f"error: {describe_os_error(e)}", fg=typer.colors.RED, err=True)
         sys.exit(2)
     except KeyboardInterrupt:
@@ -83,6 +86,14 @@ def main() -> None:
         if e.code == 130 and isinstance(getattr(e.__context__, "__cause__", None), KeyboardInterrupt):
             _say_interrupted()
         raise
+
+
+def _tell_the_launcher(error: object) -> None:
+    # A rank of a distributed training: torch's elastic launcher reports this message for it (lptpipe train --nproc).
+    if "TORCHELASTIC_ERROR_FILE" in os.environ:
+        from lptpipe.training.distributed import record_failure
+
+        record_failure(error)
 
 
 def _say_interrupted() -> None:

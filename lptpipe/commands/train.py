@@ -9,6 +9,7 @@ import typer
 
 from lptpipe.errors import ConfigError
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
+from lptpipe.training.distributed import DEFAULT_TIMEOUT_S
 
 
 def train(
@@ -138,6 +139,35 @@ def train(
             "training.<field> (e.g. training.warmup_iters=50), project.<field> or accumulate.num_scans.",
         ),
     ] = None,
+    nproc: Annotated[
+        int | None,
+        typer.Option(
+            "--nproc",
+            min=1,
+            help="Train on N processes on this machine, one per GPU with --device cuda (cuda:0 .. cuda:N-1), or N CPU "
+            "processes with --device cpu: the same as `torchrun --nproc-per-node N -m lptpipe train ...` (torch's "
+            "elastic launcher). --batch-size stays the whole batch, split over the processes. Several machines: "
+            "torchrun (README, \"Training on several GPUs\").",
+        ),
+    ] = None,
+    accumulate: Annotated[
+        int | None,
+        typer.Option(
+            "--accumulate",
+            min=1,
+            help="Micro-batches each process runs before an optimiser step (training.accumulate; default 1): the "
+            "micro-batch per device is batch / (processes x K), so K trades memory for time.",
+        ),
+    ] = None,
+    dist_timeout: Annotated[
+        float,
+        typer.Option(
+            "--dist-timeout",
+            min=1.0,
+            help="Seconds a process of a distributed run waits for the others (to start, and at every step) before "
+            "it stops with an error naming its rank.",
+        ),
+    ] = DEFAULT_TIMEOUT_S,
     quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
     progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
     recipe: Annotated[
@@ -169,6 +199,13 @@ def train(
     def echo(message: str) -> None:
         typer.echo(message, err=True)
 
+    if nproc is not None and nproc > 1:
+        given = dict(locals())
+        if recipe is None:  # every error a rank would meet, met once here before any process starts
+            _check_before_launch(given, nproc)
+        launch_ranks(nproc, threads, dist_timeout, device, _rank_args(given))
+        return
+
     if recipe is not None:
         given = {
             "--config": config is not None,
@@ -181,6 +218,7 @@ def train(
             "--init-imagenet": init_imagenet is not None,
             "--resume": resume,
             "--amp": amp is not None,
+            "--accumulate": accumulate is not None,
         }
         refused = [name for name, present in given.items() if present]
         if refused:
@@ -208,6 +246,8 @@ def train(
         workers=workers,
         threads=threads,
         checkpoint_every=checkpoint_every,
+        accumulate=accumulate,
+        dist_timeout=dist_timeout,
         init_imagenet=init_imagenet,
         init_from=init_from,
         overrides=tuple(overrides),
@@ -230,3 +270,63 @@ def amp_overrides(amp: str | None, device: str) -> list[str]:
         raise ConfigError("--amp fp16 needs --device cuda: fp16 autocast with a gradient scaler is a GPU mode; on the "
                           "CPU use --amp bf16")
     return [f"training.amp={amp}", f"training.amp_on_cpu={'true' if amp == 'bf16' else 'false'}"]
+
+
+# The options a rank started by --nproc takes as they were given (name in train()'s signature -> its flag).
+_RANK_OPTIONS = {
+    "out": "--out", "data": "--data", "version": "--version", "split": "--split", "config": "--config",
+    "iters": "--iters", "batch_size": "--batch-size", "lr": "--lr", "device": "--device", "seed": "--seed",
+    "workers": "--workers", "amp": "--amp", "threads": "--threads", "checkpoint_every": "--checkpoint-every",
+    "init_imagenet": "--init-imagenet", "init_from": "--init-from", "accumulate": "--accumulate",
+    "dist_timeout": "--dist-timeout", "recipe": "--recipe",
+}
+
+
+def _rank_args(given: dict) -> list[str]:
+    """`train ...` for each rank: the command's options as given, without --nproc."""
+    args = ["train"]
+    for name, flag in _RANK_OPTIONS.items():
+        if given.get(name) is not None:
+            args += [flag, str(given[name])]
+    for override in given.get("set_") or ():
+        args += ["--set", override]
+    if given.get("resume"):
+        args.append("--resume")
+    if given.get("quiet"):
+        args.append("--quiet")
+    if given.get("progress") is not None:
+        args.append("--progress" if given["progress"] else "--no-progress")
+    return args
+
+
+def launch_ranks(nproc: int, threads: int | None, timeout_s: float, device: str, args: list[str]) -> None:
+    """`train` as `nproc` ranks on this machine (lptpipe.training.distributed.launch_local)."""
+    from lptpipe.pipeline.threads import thread_env, threads_per_worker
+    from lptpipe.training.distributed import launch_local, world_from_env
+
+    if world_from_env().distributed:
+        raise ConfigError("--nproc inside a job torchrun started: give the processes to torchrun, or --nproc alone")
+    if "--recipe" in args:
+        raise ConfigError("--recipe with --nproc: a recipe trains on one process for now")
+    environ = {}
+    if device.strip().lower() == "cpu":
+        # Each CPU rank gets its share of the cores; gloo between processes of one machine stays on the loopback.
+        environ = {**thread_env(threads_per_worker(nproc, threads)), "GLOO_SOCKET_IFNAME": "lo"}
+    launch_local(nproc, args, timeout_s=timeout_s, environ=environ)
+
+
+def _check_before_launch(given: dict, nproc: int) -> None:
+    """Resolve the run as rank 0 of `nproc` would (read-only): a bad option or a batch that does not split stops
+    the command before the ranks start."""
+    from lptpipe.training.distributed import World
+    from lptpipe.training.resolve import TrainOptions, resolve
+
+    options = TrainOptions(
+        out=given["out"], data=given["data"], version=given["version"], split=given["split"], config=given["config"],
+        iters=given["iters"], batch_size=given["batch_size"], lr=given["lr"], device=given["device"],
+        resume=given["resume"], seed=given["seed"], workers=given["workers"], threads=given["threads"],
+        checkpoint_every=given["checkpoint_every"], accumulate=given["accumulate"],
+        init_imagenet=given["init_imagenet"], init_from=given["init_from"],
+        overrides=(*(given["set_"] or ()), *amp_overrides(given["amp"], given["device"])), progress=False,
+    )
+    resolve(options, echo=lambda _message: None, world=World(0, nproc, 0, nproc))

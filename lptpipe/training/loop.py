@@ -9,7 +9,10 @@ run's bit for bit.
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
+import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -23,7 +26,8 @@ from lptpipe.device import parse_torch_device, usable_device
 from lptpipe.errors import ConfigError, LptpipeError
 from lptpipe.training import checkpointing as ckpt
 from lptpipe.training.config import TrainingConfig
-from lptpipe.training.data import SampleOrder, TripletDataset, batches
+from lptpipe.training.data import BatchShare, SampleOrder, TripletDataset, batches
+from lptpipe.training.distributed import World, broadcast, mean_over_ranks
 from lptpipe.training.imagenet import init_backbone_from_imagenet
 from lptpipe.training.run_dir import FINAL_MODEL, TrainingLog, write_run
 from lptpipe.training.statistics import normalisation_of, statistics_sample
@@ -50,6 +54,7 @@ class TrainingSetup:
     progress: bool = True
     echo: Callable[[str], None] = print
     reschedule: dict[str, Any] | None = None  # a --resume that changes the schedule's length (resolve)
+    world: World = field(default_factory=World)  # this process's rank among the training processes
 
 
 @dataclass
@@ -145,6 +150,33 @@ def _timed(stream: Iterator[Any], waits: list[float]) -> Iterator[Any]:
         yield item
 
 
+def _grouped(stream: Iterator[Any], size: int) -> Iterator[list[Any]]:
+    """The items of `stream` in lists of `size`: the micro-batches of one optimiser step."""
+    items = iter(stream)
+    while group := list(itertools.islice(items, size)):
+        yield group
+
+
+def _slowest(world: World, seconds: float) -> float:
+    """The longest of the ranks' waits: a step goes at the pace of the rank whose data came last."""
+    if not world.distributed:
+        return seconds
+    import torch.distributed as dist
+
+    value = torch.tensor([seconds], dtype=torch.float64)
+    dist.all_reduce(value, op=dist.ReduceOp.MAX)
+    return float(value.item())
+
+
+def train_mode(model: torch.nn.Module, training: TrainingConfig) -> None:
+    """model.train(), batch norm held in evaluation mode where training.freeze_batchnorm asks for it."""
+    model.train()
+    if training.freeze_batchnorm:
+        for module in model.modules():
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.eval()
+
+
 def run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
     """Train (or resume) the run `setup` describes; returns where it ended and this session's log entries."""
     threads = torch.get_num_threads()
@@ -162,10 +194,13 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
 
     training = setup.training
     out = setup.out
+    world = setup.world
+    leader = world.leader  # rank 0 alone writes the run folder; every rank reads it
     device = resolve_device(setup.device)
     schedule = training.schedule()
     order = SampleOrder(len(setup.dataset), training.seed)
-    ckpt.remove_stale_temporaries(out)
+    if leader:
+        ckpt.remove_stale_temporaries(out)
 
     if resume:
         folder = ckpt.latest_checkpoint(out)
@@ -182,12 +217,12 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
             )
         start = int(state["iteration"])
         normalisation = model.normalisation
-        if setup.reschedule is not None:
+        if setup.reschedule is not None and leader:
             _record_reschedule(out, setup, training)
         if start >= training.iterations:
             setup.echo(f"{out}: the run already finished its {training.iterations} iterations; nothing to do")
             final = out / FINAL_MODEL
-            if not final.is_file():  # killed between its last checkpoint and the final model: as a finish writes it
+            if leader and not final.is_file():  # killed between its last checkpoint and the final model
                 TrainingLog(out, start).close()  # iterations logged after the checkpoint are not in the model
                 _save_final(final, model, {**model_metadata(setup), "iteration": str(start)})
             return TrainingOutcome(start_iteration=start, iterations=training.iterations, final_model=final)
@@ -201,7 +236,10 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
             normalisation, stats_info = model.normalisation, None
             setup.echo(f"initialised from {setup.init_from}: every weight and its input normalisation")
         else:
-            normalisation, stats_info = compute_normalisation(setup.dataset, training, setup.progress)
+            # Rank 0 computes the statistics; the others take its numbers rather than read the same triplets again.
+            normalisation, stats_info = broadcast(
+                world, compute_normalisation(setup.dataset, training, setup.progress) if leader else None
+            )
             setup.echo(
                 f"normalisation from {stats_info['triplets']} triplets ({stats_info['pixels']} pixels): "
                 f"mean {[round(v, 4) for v in normalisation.mean]}, std {[round(v, 4) for v in normalisation.std]}"
@@ -219,21 +257,33 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
                 "not_loaded": report.not_loaded,
             }
         model.to(device)
-        write_run(
-            out,
-            setup.identity,
-            {
-                "normalisation": normalisation.to_dict(),
-                "normalisation_sample": stats_info,
-                "imagenet_init": imagenet_info,
-                "samples": len(setup.dataset),
-                "training": training.to_dict(),
-            },
-        )
+        if leader:
+            write_run(
+                out,
+                setup.identity,
+                {
+                    "normalisation": normalisation.to_dict(),
+                    "normalisation_sample": stats_info,
+                    "imagenet_init": imagenet_info,
+                    "samples": len(setup.dataset),
+                    "training": training.to_dict(),
+                },
+            )
         start = 0
         state = None
 
-    model.train()
+    model.set_per_triplet(training.per_triplet)
+    if world.distributed:
+        from lptpipe.training.sync_batchnorm import convert_for_distributed
+
+        # Batch norm over the micro-batches of every rank together, as one process would see them.
+        model = convert_for_distributed(model, device).to(device)
+    train_mode(model, training)
+    network: torch.nn.Module = model
+    if world.distributed:
+        network = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
     optimizer = torch.optim.SGD(
         model.parameters(), lr=schedule.lr(min(start, training.iterations - 1)), momentum=training.momentum,
         weight_decay=training.weight_decay,
@@ -246,10 +296,13 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
             scaler.load_state_dict(state["grad_scaler"])
         ckpt.restore_rng_state(state["rng"], folder / ckpt.STATE_FILE)
     setup.dataset.normalisation = normalisation
+    setup.dataset.draw_seeds = training.seed if training.per_triplet else None
 
     metadata = model_metadata(setup)
 
     def checkpoint(iteration: int, last_entry: dict[str, Any]) -> None:
+        if not leader:
+            return
         state_out = {
             "iteration": iteration,
             "lr": schedule.lr(iteration) if iteration < training.iterations else None,
@@ -267,40 +320,61 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
             out, model, optimizer, state_out, metadata={**metadata, "iteration": str(iteration)}
         )
 
-    log = TrainingLog(out, start)
+    log = TrainingLog(out, start) if leader else None
     entries: list[dict[str, Any]] = []
     bar = tqdm(
         total=training.iterations,
         initial=start,
         desc="train",
         unit="it",
-        disable=not setup.progress,
+        disable=not (setup.progress and leader),
         dynamic_ncols=True,
     )
+    accumulate = training.accumulate
+    share = BatchShare(world.rank, world.world_size, accumulate)
     session_start = time.perf_counter()
     try:
         tick = time.perf_counter()
         waits: list[float] = []
-        stream = _timed(
-            batches(setup.dataset, order, training.batch_size, start, training.iterations, setup.workers), waits
+        stream = _grouped(
+            _timed(
+                batches(setup.dataset, order, training.batch_size, start, training.iterations, setup.workers, share),
+                waits,
+            ),
+            accumulate,
         )
-        for iteration, (images, targets) in zip(range(start, training.iterations), stream, strict=True):
+        for iteration, micro_batches in zip(range(start, training.iterations), stream, strict=True):
             lr = schedule.lr(iteration)
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            images = images.to(device, non_blocking=True)
-            targets = [t.to(device) for t in targets] if device.type != "cpu" else targets
-            with torch.autocast(device_type=device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
-                losses = model(images, targets)
-            total = sum(losses.values())
-            values = {name: value.detach().item() for name, value in losses.items()}
-            if not torch.isfinite(total):
+            optimizer.zero_grad(set_to_none=True)
+            names, summed = None, None
+            for k, (images, targets) in enumerate(micro_batches):
+                images = images.to(device, non_blocking=True)
+                targets = [t.to(device) for t in targets] if device.type != "cpu" else targets
+                # The gradients are averaged over the ranks once, after the last micro-batch.
+                syncing = network is model or k == accumulate - 1
+                with contextlib.nullcontext() if syncing else network.no_sync():
+                    with torch.autocast(device_type=device.type, dtype=dtype or torch.float32,
+                                        enabled=dtype is not None):
+                        losses = network(images, targets)
+                    total = sum(losses.values())
+                    scaler.scale(total if accumulate == 1 else total / accumulate).backward()
+                names = list(losses)
+                values = torch.stack([*(v.detach().float() for v in losses.values()), total.detach().float()])
+                summed = values if summed is None else summed + values
+            assert names is not None and summed is not None
+            step_wait = sum(waits[-accumulate:])
+            means = summed.to("cpu", torch.float64)
+            if accumulate > 1:
+                means = means / accumulate
+            means = mean_over_ranks(world, means).tolist()
+            loss_values = dict(zip(names, means[:-1], strict=True))
+            if not math.isfinite(means[-1]):
                 raise TrainingError(
-                    f"iteration {iteration}: the loss is not finite ({values}); the last checkpoint is intact "
+                    f"iteration {iteration}: the loss is not finite ({loss_values}); the last checkpoint is intact "
                     f"(lower --lr, or check the data)"
                 )
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(total).backward()
             scaler.unscale_(optimizer)
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), training.grad_clip_norm)
             scaler.step(optimizer)
@@ -310,15 +384,16 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
             entry = {
                 "iteration": iteration,
                 "lr": lr,
-                **values,
-                "loss": total.detach().item(),
+                **loss_values,
+                "loss": means[-1],
                 "grad_norm": float(grad_norm),
                 "time": round(now - tick, 4),
-                "data_wait": round(waits[-1], 4),
+                "data_wait": round(_slowest(world, step_wait), 4),
                 "elapsed": round(now - session_start, 3),
             }
             tick = now
-            log.write(entry)
+            if log is not None:
+                log.write(entry)
             entries.append(entry)
             bar.update(1)
             bar.set_postfix(loss=f"{entry['loss']:.4f}", lr=f"{lr:.3g}")
@@ -327,10 +402,12 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
                 checkpoint(done, entry)
     finally:
         bar.close()
-        log.close()
+        if log is not None:
+            log.close()
 
     final = out / FINAL_MODEL
-    _save_final(final, model, {**metadata, "iteration": str(training.iterations)})
+    if leader:
+        _save_final(final, model, {**metadata, "iteration": str(training.iterations)})
     if entries:
         rate = len(entries) / max(entries[-1]["elapsed"], 1e-9)
         mean_last = sum(e["loss"] for e in entries[-10:]) / len(entries[-10:])

@@ -351,10 +351,15 @@ def step_options(step: TrainingStep, folder: Path, previous_model: Path | None, 
 
 def train_in_folder(options: TrainOptions, echo: Callable[[str], None]) -> None:
     """One `lptpipe train` run: its folder locked, resolved, trained (or resumed)."""
+    from lptpipe.training import distributed
     from lptpipe.training.loop import run_training
     from lptpipe.training.resolve import resolve
     from lptpipe.training.run_dir import RunLock
 
+    world = distributed.world_from_env()
+    if world.distributed:
+        _train_as_rank(options, echo, world)
+        return
     # Locked before resolve reads the folder: what it checks (fresh, same run, latest checkpoint) stays true.
     lock = RunLock(options.out)
     with lock:
@@ -364,6 +369,43 @@ def train_in_folder(options: TrainOptions, echo: Callable[[str], None]) -> None:
         except BaseException:
             lock.discard_if_unused()  # a run refused before it wrote anything leaves no folder
             raise
+
+
+def _train_as_rank(options: TrainOptions, echo: Callable[[str], None], world: Any) -> None:
+    """One rank of a distributed run (torchrun's environment): rank 0 holds the folder's lock and writes; every rank
+    resolves the run, and they agree that all of them could before any trains."""
+    import contextlib
+
+    import torch
+
+    from lptpipe.training import distributed
+    from lptpipe.training.loop import resolve_device, run_training
+    from lptpipe.training.resolve import resolve
+    from lptpipe.training.run_dir import RunLock
+
+    say = echo if world.leader else (lambda _message: None)
+    distributed.start(world, resolve_device(distributed.rank_device(options.device, world)), options.dist_timeout)
+    try:
+        lock = RunLock(options.out) if world.leader else contextlib.nullcontext()
+        with lock:
+            try:
+                failure: BaseException | None = None
+                try:
+                    setup, resuming = resolve(options, say, world)
+                except Exception as e:  # every rank hears of it below, so none waits for this one
+                    failure = e
+                distributed.agree(world, failure)
+                threads = setup.threads or torch.get_num_threads()
+                say(f"training on {world.world_size} processes ({'gloo' if setup.device == 'cpu' else 'nccl'}), "
+                    f"{setup.training.micro_batch(world.world_size)} triplet(s) per process and micro-batch, "
+                    f"{setup.training.accumulate} micro-batch(es) per step, {threads} thread(s) each")
+                run_training(setup, resume=resuming)
+            except BaseException:
+                if isinstance(lock, RunLock):
+                    lock.discard_if_unused()
+                raise
+    finally:
+        distributed.stop()
 
 
 def run_recipe(recipe: Recipe, common: TrainOptions, echo: Callable[[str], None]) -> Path:

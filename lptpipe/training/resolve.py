@@ -21,7 +21,9 @@ from lptpipe.config_files import load_config_file
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.accumulate import check_num_scans
 from lptpipe.overrides import apply_overrides
+from lptpipe.pipeline.threads import threads_per_worker
 from lptpipe.training.config import TrainingConfig, load_training_config
+from lptpipe.training.distributed import DEFAULT_TIMEOUT_S, World, rank_device
 from lptpipe.training.loop import TrainingSetup, find_backbone, resolve_device
 from lptpipe.training.run_dir import RUN_FILE, check_fresh_out, check_log, check_same_run, read_run
 
@@ -47,10 +49,12 @@ class TrainOptions:
     workers: int = 0
     threads: int | None = None
     checkpoint_every: int | None = None
+    accumulate: int | None = None
     init_imagenet: Path | None = None
     init_from: Path | None = None
     overrides: tuple[str, ...] = ()
     progress: bool = True
+    dist_timeout: float = DEFAULT_TIMEOUT_S  # seconds a rank waits for the others (torchrun runs)
 
 
 def _pipeline_sections() -> dict[str, dict[str, Any]]:
@@ -65,12 +69,16 @@ def _explicit(options: TrainOptions) -> dict[str, Any]:
         "lr": options.lr,
         "seed": options.seed,
         "checkpoint_every": options.checkpoint_every,
+        "accumulate": options.accumulate,
     }
     return {k: v for k, v in given.items() if v is not None}
 
 
-def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple[TrainingSetup, bool]:
-    """The run to do and whether it resumes; every user error is raised here, before any training."""
+def resolve(
+    options: TrainOptions, echo: Callable[[str], None] = print, world: World | None = None
+) -> tuple[TrainingSetup, bool]:
+    """The run to do and whether it resumes; every user error is raised here, before any training. `world`: this
+    process's rank among the training processes (torchrun's), one process where None."""
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.geometry.projection import ProjectionParams
     from lptpipe.model.checkpoint import config_differences, read_checkpoint_config, weight_differences
@@ -149,7 +157,10 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
         if retuned:
             echo(f"{options.init_from}: the run retunes (the weights mean the same): " + "; ".join(retuned))
 
-    resolve_device(options.device)
+    world = world if world is not None else World()
+    device = rank_device(options.device, world)
+    resolve_device(device)
+    training.micro_batch(world.world_size)  # the batch splits over the processes and micro-batches, or an error
     reader = NuScenesReader(data, version)
     keys = split_samples(reader, split)
     identity = {
@@ -182,14 +193,16 @@ def resolve(options: TrainOptions, echo: Callable[[str], None] = print) -> tuple
         model_config=model_config,
         training=training,
         identity=identity,
-        device=options.device,
+        device=device,
         workers=options.workers,
-        threads=options.threads,
+        threads=options.threads if options.threads is not None or not world.distributed or device != "cpu"
+        else threads_per_worker(world.local_world_size, None),
         init_imagenet=Path(init_imagenet) if init_imagenet is not None and not resume else None,
         init_from=Path(options.init_from) if init_from is not None and not resume else None,
         progress=options.progress,
         echo=echo,
         reschedule=reschedule,
+        world=world,
     )
     return setup, resume
 
