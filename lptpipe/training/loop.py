@@ -5,6 +5,10 @@ named losses, backpropagate, clip the gradient's L2 norm, step, log. Every `chec
 iterations (and at the end) the whole state is checkpointed, so `--resume` continues with the same
 iteration, learning rate, data order and RNG: on the CPU a resumed run's losses equal an uninterrupted
 run's bit for bit.
+
+On several processes (setup.world, lptpipe.training.distributed) each rank reads its slice of batch i in
+`accumulate` micro-batches, DistributedDataParallel averages the gradients after the last one, and rank 0 alone
+writes the log, the checkpoints and the model; nothing written depends on the number of processes.
 """
 
 from __future__ import annotations

@@ -21,7 +21,6 @@ from lptpipe.config_files import load_config_file
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.accumulate import check_num_scans
 from lptpipe.overrides import apply_overrides
-from lptpipe.pipeline.threads import threads_per_worker
 from lptpipe.training.config import TrainingConfig, load_training_config
 from lptpipe.training.distributed import DEFAULT_TIMEOUT_S, World, rank_device
 from lptpipe.training.loop import TrainingSetup, find_backbone, resolve_device
@@ -195,8 +194,7 @@ def resolve(
         identity=identity,
         device=device,
         workers=options.workers,
-        threads=options.threads if options.threads is not None or not world.distributed or device != "cpu"
-        else threads_per_worker(world.local_world_size, None),
+        threads=options.threads,  # a rank's default: what its launcher set (OMP_NUM_THREADS; --nproc divides the CPUs)
         init_imagenet=Path(init_imagenet) if init_imagenet is not None and not resume else None,
         init_from=Path(options.init_from) if init_from is not None and not resume else None,
         progress=options.progress,
