@@ -35,6 +35,7 @@ from lptpipe.training.distributed import World, broadcast, mean_over_ranks
 from lptpipe.training.imagenet import init_backbone_from_imagenet
 from lptpipe.training.run_dir import FINAL_MODEL, TrainingLog, write_run
 from lptpipe.training.statistics import normalisation_of, statistics_sample
+from lptpipe.training.sync_batchnorm import batchnorm_for_training
 
 
 class TrainingError(LptpipeError):
@@ -277,11 +278,8 @@ def _run_training(setup: TrainingSetup, *, resume: bool) -> TrainingOutcome:
         state = None
 
     model.set_per_triplet(training.per_triplet)
-    if world.distributed:
-        from lptpipe.training.sync_batchnorm import convert_for_distributed
-
-        # Batch norm over the micro-batches of every rank together, as one process would see them.
-        model = convert_for_distributed(model, device).to(device)
+    # Batch norm over the micro-batches of every rank together, as one process would see them.
+    model = batchnorm_for_training(model, device, world.distributed, training.per_triplet).to(device)
     train_mode(model, training)
     network: torch.nn.Module = model
     if world.distributed:

@@ -17,8 +17,10 @@ from torch import Tensor, nn
 from torch.nn.modules.batchnorm import _BatchNorm
 
 
-def _all_reduce_sum(tensor: Tensor, group: dist.ProcessGroup) -> Tensor:
-    """The sum over the group's ranks; its backward sums the gradients over the ranks too."""
+def _all_reduce_sum(tensor: Tensor, group: dist.ProcessGroup | None) -> Tensor:
+    """The sum over the group's ranks; its backward sums the gradients over the ranks too. No group: one rank."""
+    if group is None:
+        return tensor
     # Imported here: the module fails to import on torch builds without distributed support.
     import torch.distributed.nn.functional as dist_nn
 
@@ -46,9 +48,13 @@ class GroupBatchNorm(_BatchNorm):
         process_group: dist.ProcessGroup | None = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
+        alone_too: bool = False,
     ) -> None:
         super().__init__(num_features, eps, momentum, affine, track_running_stats, device=device, dtype=dtype)
         self.process_group = process_group
+        # Its own statistics in training also without a group to share them with, so that one process and many
+        # compute the same numbers: torch's kernel rounds otherwise, and training amplifies any difference.
+        self.alone_too = alone_too
 
     def _check_input_dim(self, input: Tensor) -> None:
         if input.dim() < 2:
@@ -65,7 +71,7 @@ class GroupBatchNorm(_BatchNorm):
     def forward(self, input: Tensor) -> Tensor:
         self._check_input_dim(input)
         group = self._sync_group()
-        if group is None:
+        if group is None and not (self.training and self.alone_too):
             return super().forward(input)
         if input.shape[1] != self.num_features:
             raise ValueError(f"expected {self.num_features} channels in dim 1, got input of shape {tuple(input.shape)}")
@@ -152,3 +158,21 @@ def convert_for_distributed(module: nn.Module, device: torch.device) -> nn.Modul
     if device.type == "cuda":
         return nn.SyncBatchNorm.convert_sync_batchnorm(module)
     return convert_to_group_batchnorm(module)
+
+
+def batchnorm_for_training(module: nn.Module, device: torch.device, distributed: bool, same_on_any_split: bool
+                           ) -> nn.Module:
+    """The batch norms a training run uses: synchronised where it is distributed; on the CPU, where the run is to
+    give the same model however its batch is split (training.per_triplet), GroupBatchNorm on one process too, so
+    that every split computes the statistics with the same arithmetic (measured: with torch's kernel on one
+    process and GroupBatchNorm on two, a rounding-level difference flipped a sampled RoI within 3 iterations).
+    CUDA's kernels are not deterministic to begin with: there one process keeps torch's batch norm."""
+    if device.type != "cuda" and same_on_any_split:
+        converted = convert_to_group_batchnorm(module)
+        for layer in converted.modules():
+            if isinstance(layer, GroupBatchNorm):
+                layer.alone_too = True
+        return converted
+    if distributed:
+        return convert_for_distributed(module, device)
+    return module

@@ -2,7 +2,7 @@
 
 The runs start from the shipped model: a trained network, where float rounding stays rounding. From a random
 initialisation batch norm over nearly constant channels makes the gradient ill-conditioned (norm ~300, clipped to
-35), and two single-process runs that differ only in their thread count part by 5e-2 in a weight within 5 iterations:
+35), and two single-process runs that differ only in their thread count part by 7e-2 in a weight within 5 iterations:
 no split of the batch can be compared there (docs/DECISIONS.md, "Training on several processes").
 """
 
@@ -33,6 +33,8 @@ from lptpipe.training.resolve import TrainOptions, resolve
 SHIPPED = Path(__file__).resolve().parents[2] / "lptpipe" / "assets" / "efficientlpt-lite.safetensors"
 # Float rounding only: the largest weight difference the issue allows between two splits of one batch.
 WEIGHT_TOLERANCE = 1e-5
+ITERATIONS = 5  # the issue's; at the 6th a rounding-level difference flips a sampled RoI (docs/DECISIONS.md)
+KILLED_AT = 3
 
 
 def test_each_rank_reads_its_slice_of_every_batch_in_micro_batches() -> None:
@@ -162,7 +164,7 @@ def cpu_env() -> dict[str, str]:
 @pytest.fixture(scope="module")
 def two_process_run(tmp_path_factory, mini_root: Path, cpu_env) -> Path:
     out = tmp_path_factory.mktemp("distributed") / "two"
-    err = _run(*_train_args(out, mini_root, 2, "--nproc", 2), env=cpu_env)
+    err = _run(*_train_args(out, mini_root, ITERATIONS, "--nproc", 2), env=cpu_env)
     assert "training on 2 processes (gloo), 1 triplet(s) per process and micro-batch" in err
     return out
 
@@ -171,7 +173,7 @@ def two_process_run(tmp_path_factory, mini_root: Path, cpu_env) -> Path:
 def test_two_processes_train_the_model_one_process_trains(two_process_run: Path, mini_root: Path, tmp_path: Path,
                                                           cpu_env) -> None:
     one = tmp_path / "one"
-    _run(*_train_args(one, mini_root, 2, "--threads", 2), env=cpu_env)
+    _run(*_train_args(one, mini_root, ITERATIONS, "--threads", 2), env=cpu_env)
     assert _largest_weight_difference(one / "model.safetensors", two_process_run / "model.safetensors") < (
         WEIGHT_TOLERANCE)
     shipped = load_file(str(SHIPPED))
@@ -180,7 +182,7 @@ def test_two_processes_train_the_model_one_process_trains(two_process_run: Path,
     assert moved > 100 * WEIGHT_TOLERANCE  # the runs did train: the weights moved far more than they differ
     logs = [[json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
             for run in (one, two_process_run)]
-    assert [e["iteration"] for e in logs[1]] == [0, 1]  # rank 0 alone wrote the log
+    assert [e["iteration"] for e in logs[1]] == list(range(ITERATIONS))  # rank 0 alone wrote the log
     for a, b in zip(*logs, strict=True):
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-5)  # the logged loss is the whole batch's
         assert b["data_wait"] >= 0
@@ -205,24 +207,25 @@ def test_a_killed_rank_stops_the_job_and_a_resume_on_one_process_finishes_it(
 ) -> None:
     out = tmp_path / "killed"
     marker = uuid.uuid4().hex
-    job = _lptpipe(*_train_args(out, mini_root, 2, "--nproc", 2), env={**cpu_env, "LPTPIPE_TEST_RUN": marker})
+    job = _lptpipe(*_train_args(out, mini_root, ITERATIONS, "--nproc", 2),
+                   env={**cpu_env, "LPTPIPE_TEST_RUN": marker})
     latest = out / "checkpoints" / "latest.json"
     deadline = time.monotonic() + 300
-    while not (latest.is_file() and json.loads(latest.read_text())["iteration"] == 1):
+    while not (latest.is_file() and json.loads(latest.read_text())["iteration"] == KILLED_AT):
         assert job.poll() is None and time.monotonic() < deadline, job.communicate()[1][-3000:]
-        time.sleep(0.2)
-    folder = out / "checkpoints" / "iter_0000001"
+        time.sleep(0.1)
+    folder = out / "checkpoints" / f"iter_{KILLED_AT:07d}"
     digests = {f.name: _sha256(f) for f in folder.iterdir()}
     victim = _rank_pid(marker, 1)
     assert victim is not None
-    os.kill(victim, signal.SIGKILL)  # in the middle of iteration 1: rank 0 writes, rank 1 computes
+    os.kill(victim, signal.SIGKILL)  # in the middle of iteration 3: rank 0 writes checkpoint 3, rank 1 computes
     killed = time.monotonic()
     _, err = job.communicate(timeout=120)
     assert job.returncode != 0
     assert time.monotonic() - killed < 60
     last = err.strip().splitlines()[-1]
     assert f"rank 1 (pid {victim}) was killed by SIGKILL" in last and "--resume continues" in last, last
-    assert json.loads(latest.read_text())["iteration"] == 1  # the last complete checkpoint, as it was
+    assert json.loads(latest.read_text())["iteration"] == KILLED_AT  # the last complete checkpoint, as it was
     assert {f.name: _sha256(f) for f in folder.iterdir()} == digests
     assert not (out / "model.safetensors").exists()
 
@@ -230,7 +233,7 @@ def test_a_killed_rank_stops_the_job_and_a_resume_on_one_process_finishes_it(
     assert _largest_weight_difference(out / "model.safetensors", two_process_run / "model.safetensors") < (
         WEIGHT_TOLERANCE)
     entries = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    assert [e["iteration"] for e in entries] == [0, 1]
+    assert [e["iteration"] for e in entries] == list(range(ITERATIONS))
 
 
 @pytest.mark.slow
@@ -238,6 +241,8 @@ def test_accumulated_micro_batches_train_as_the_batch_with_frozen_batch_norm(min
                                                                             cpu_env) -> None:
     # Batch norm in train mode sees one micro-batch at a time, so only with its statistics frozen do K micro-batches
     # of one process equal one batch; across processes its statistics are synchronised instead (above).
+    # Two iterations: the micro-batches' rounding differs more from the batch's than the ranks' does, and at the third
+    # iteration it flips one sampled RoI, after which the runs part (docs/DECISIONS.md).
     frozen = ("--set", "training.freeze_batchnorm=true", "--threads", 2)
     _run(*_train_args(tmp_path / "batch", mini_root, 2, *frozen), env=cpu_env)
     _run(*_train_args(tmp_path / "accumulated", mini_root, 2, "--accumulate", 2, *frozen), env=cpu_env)

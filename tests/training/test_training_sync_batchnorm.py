@@ -12,7 +12,12 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from torch import nn
 
-from lptpipe.training.sync_batchnorm import GroupBatchNorm, convert_for_distributed, convert_to_group_batchnorm
+from lptpipe.training.sync_batchnorm import (
+    GroupBatchNorm,
+    batchnorm_for_training,
+    convert_for_distributed,
+    convert_to_group_batchnorm,
+)
 
 WORLD_SIZE = 2
 
@@ -182,3 +187,23 @@ def test_two_gloo_processes_equal_one_batchnorm_over_the_whole_batch(
     assert out_bf16.dtype == torch.bfloat16
     plain = nn.functional.batch_norm(x.detach(), None, None, training=True)
     assert max_diff(out_bf16.float(), plain) < 0.05
+
+
+def test_training_batch_norms_use_one_arithmetic_on_any_split_on_the_cpu() -> None:
+    def network() -> nn.Module:
+        torch.manual_seed(0)
+        return nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4), nn.ReLU())
+
+    cpu = torch.device("cpu")
+    same = batchnorm_for_training(network(), cpu, distributed=False, same_on_any_split=True)
+    layers = [m for m in same.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    assert len(layers) == 1 and isinstance(layers[0], GroupBatchNorm) and layers[0].alone_too
+    legacy = batchnorm_for_training(network(), cpu, distributed=False, same_on_any_split=False)
+    assert type(legacy[1]) is nn.BatchNorm2d  # the runs from before image-wise training keep torch's kernel
+    assert isinstance(batchnorm_for_training(network(), cpu, distributed=True, same_on_any_split=False)[1],
+                      GroupBatchNorm)
+    # Alone, its own statistics are torch's to rounding, and its running statistics move the same way.
+    x = torch.randn(4, 3, 6, 7, generator=torch.Generator().manual_seed(1)) * 3 + 1
+    reference = network().train()
+    assert torch.allclose(same.train()(x), reference(x), atol=1e-5)
+    assert torch.allclose(same[1].running_var, reference[1].running_var, atol=1e-6)
