@@ -301,7 +301,7 @@ def _rank_args(given: dict) -> list[str]:
 
 def launch_ranks(nproc: int, threads: int | None, timeout_s: float, device: str, args: list[str]) -> None:
     """`train` as `nproc` ranks on this machine (lptpipe.training.distributed.launch_local)."""
-    from lptpipe.pipeline.threads import thread_env, threads_per_worker
+    from lptpipe.pipeline.threads import environment, thread_env, threads_per_worker
     from lptpipe.training.distributed import launch_local, world_from_env
 
     if world_from_env().distributed:
@@ -312,7 +312,8 @@ def launch_ranks(nproc: int, threads: int | None, timeout_s: float, device: str,
     if device.strip().lower() == "cpu":
         # Each CPU rank gets its share of the cores; gloo between processes of one machine stays on the loopback.
         environ = {**thread_env(threads_per_worker(nproc, threads)), "GLOO_SOCKET_IFNAME": "lo"}
-    launch_local(nproc, args, timeout_s=timeout_s, environ=environ)
+    with environment(environ):  # the ranks inherit it
+        launch_local(nproc, args, timeout_s=timeout_s)
 
 
 def _check_before_launch(given: dict, nproc: int) -> None:

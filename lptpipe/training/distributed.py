@@ -184,9 +184,10 @@ def failure_line(rank: int, failure: Any) -> str:
             f"continues from it")
 
 
-def launch_local(nproc: int, rank_args: Sequence[str], *, timeout_s: float, environ: Mapping[str, str]) -> None:
+def launch_local(nproc: int, rank_args: Sequence[str], *, timeout_s: float) -> None:
     """Run `python -m lptpipe <rank_args>` as `nproc` ranks on this machine (torch's elastic launcher, with a c10d
-    rendezvous on the loopback, no restarts); DistributedError with one line naming the rank that failed first.
+    rendezvous on the loopback, no restarts), each with this process's environment; DistributedError with one line
+    naming the rank that failed first.
 
     A rank that dies takes the others down: the agent sees it within a second and stops the rest.
     """
@@ -207,8 +208,6 @@ def launch_local(nproc: int, rank_args: Sequence[str], *, timeout_s: float, envi
         monitor_interval=0.5,
         local_addr="127.0.0.1",
     )
-    saved = {name: os.environ.get(name) for name in environ}
-    os.environ.update(environ)  # the ranks inherit this environment
     try:
         elastic_launch(config, sys.executable)("-m", "lptpipe", *rank_args)
     except ChildFailedError as e:
@@ -216,9 +215,3 @@ def launch_local(nproc: int, rank_args: Sequence[str], *, timeout_s: float, envi
         failures = sorted(e.failures.items(), key=lambda item: (item[1].exitcode == -signal.SIGTERM,
                                                                  item[1].timestamp, item[0]))
         raise DistributedError(failure_line(*failures[0])) from None
-    finally:
-        for name, value in saved.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
