@@ -207,6 +207,11 @@ def train(
         return
 
     if recipe is not None:
+        from lptpipe.training.distributed import world_from_env
+
+        if world_from_env().distributed:
+            raise ConfigError("--recipe under torchrun: a recipe trains on one process for now; run its steps as "
+                              "single runs (lptpipe train --init-from the step before) to train them on several")
         given = {
             "--config": config is not None,
             "--iters": iters is not None,
@@ -307,7 +312,8 @@ def launch_ranks(nproc: int, threads: int | None, timeout_s: float, device: str,
     if world_from_env().distributed:
         raise ConfigError("--nproc inside a job torchrun started: give the processes to torchrun, or --nproc alone")
     if "--recipe" in args:
-        raise ConfigError("--recipe with --nproc: a recipe trains on one process for now")
+        raise ConfigError("--recipe with --nproc: a recipe trains on one process for now; run its steps as single "
+                          "runs (lptpipe train --init-from the step before) to train them on several")
     environ = {}
     if device.strip().lower() == "cpu":
         # Each CPU rank gets its share of the cores; gloo between processes of one machine stays on the loopback.

@@ -374,8 +374,6 @@ def train_in_folder(options: TrainOptions, echo: Callable[[str], None]) -> None:
 def _train_as_rank(options: TrainOptions, echo: Callable[[str], None], world: Any) -> None:
     """One rank of a distributed run (torchrun's environment): rank 0 holds the folder's lock and writes; every rank
     resolves the run, and they agree that all of them could before any trains."""
-    import contextlib
-
     import torch
 
     from lptpipe.training import distributed
@@ -385,26 +383,29 @@ def _train_as_rank(options: TrainOptions, echo: Callable[[str], None], world: An
 
     say = echo if world.leader else (lambda _message: None)
     distributed.start(world, resolve_device(distributed.rank_device(options.device, world)), options.dist_timeout)
+    lock = RunLock(options.out) if world.leader else None
     try:
-        lock = RunLock(options.out) if world.leader else contextlib.nullcontext()
-        with lock:
-            try:
-                failure: BaseException | None = None
-                try:
-                    setup, resuming = resolve(options, say, world)
-                except Exception as e:  # every rank hears of it below, so none waits for this one
-                    failure = e
-                distributed.agree(world, failure)
-                threads = setup.threads or torch.get_num_threads()
-                say(f"training on {world.world_size} processes ({'gloo' if setup.device == 'cpu' else 'nccl'}), "
-                    f"{setup.training.micro_batch(world.world_size)} triplet(s) per process and micro-batch, "
-                    f"{setup.training.accumulate} micro-batch(es) per step, {threads} thread(s) each")
-                run_training(setup, resume=resuming)
-            except BaseException:
-                if isinstance(lock, RunLock):
-                    lock.discard_if_unused()
-                raise
+        failure: BaseException | None = None
+        try:
+            if lock is not None:
+                lock.acquire()
+            setup, resuming = resolve(options, say, world)
+        except Exception as e:  # every rank hears of it below, so that none waits for one that has given up
+            failure = e
+        try:
+            distributed.agree(world, failure)
+            threads = setup.threads or torch.get_num_threads()
+            say(f"training on {world.world_size} processes ({'gloo' if setup.device == 'cpu' else 'nccl'}), "
+                f"{setup.training.micro_batch(world.world_size)} triplet(s) per process and micro-batch, "
+                f"{setup.training.accumulate} micro-batch(es) per step, {threads} thread(s) each")
+            run_training(setup, resume=resuming)
+        except BaseException:
+            if lock is not None:
+                lock.discard_if_unused()  # a run refused before it wrote anything leaves no folder
+            raise
     finally:
+        if lock is not None:
+            lock.release()
         distributed.stop()
 
 

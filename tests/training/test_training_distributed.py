@@ -129,6 +129,21 @@ def test_a_rank_that_cannot_reach_the_rendezvous_fails_with_a_message(tmp_path: 
     assert not (tmp_path / "run").exists()  # rank 1 writes nothing
 
 
+def test_a_run_folder_another_training_holds_stops_every_rank_at_once(tmp_path: Path, mini_root: Path) -> None:
+    from lptpipe.training.run_dir import RunLock
+
+    out = tmp_path / "run"
+    with RunLock(out):  # another lptpipe train holds the folder: rank 0 cannot lock it, rank 1 must not wait for it
+        start = time.monotonic()
+        process = _lptpipe("train", "--nproc", 2, "--out", out, "--data", mini_root, "--version", "v1.0-mini",
+                           "--split", "mini_train", "--config", "efficientlpt-lite", "--dist-timeout", 120, "--quiet",
+                           env={**os.environ, "GLOO_SOCKET_IFNAME": "lo"})
+        _, err = process.communicate(timeout=300)
+        assert time.monotonic() - start < 60  # not the 120 s a rank would wait for one that gave up
+    assert process.returncode == 2
+    assert "rank 0: " in err.strip().splitlines()[-1] and "another lptpipe train is training this run" in err, err
+
+
 # ------------------------------------------------------------------------------------------------
 # Real runs (slow): efficientlpt-lite from the shipped model, global batch 2
 
