@@ -33,19 +33,30 @@ SCHEMA = pa.schema(
 )
 
 
+# The network this process loaded last, by what it was loaded from and with: a pool worker or a Ray actor runs many
+# scenes, and loads it once rather than once per scene. The checkpoint's size and modification time are in the key,
+# so a file replaced between two scenes is loaded again.
+_LOADED: dict[tuple[Any, ...], InferenceBackend] = {}
+
+
 def make_backend(params: InferParams, resources: PipelineResources) -> InferenceBackend:
     if params.backend == "oracle":
         return OracleBackend(seed=params.seed, input_size=params.oracle_input_size)
-    from lptpipe.inference.model_backend import ModelBackend
+    from lptpipe.inference.model_backend import ModelBackend, resolve_checkpoint
 
-    return ModelBackend.from_checkpoint(
-        resources.checkpoint,
-        device=params.device,
-        autocast=params.autocast,
-        fusion=params.fusion_overrides(),
-        range_gate={"range_gate": params.range_gate, "range_gate_fill_width": params.range_gate_fill_width},
-        flip_test=params.flip_test,
-    )
+    checkpoint = resolve_checkpoint(resources.checkpoint)
+    stat = checkpoint.stat()
+    fusion = params.fusion_overrides()
+    range_gate = {"range_gate": params.range_gate, "range_gate_fill_width": params.range_gate_fill_width}
+    key = (str(checkpoint.resolve()), stat.st_size, stat.st_mtime_ns, params.device, params.autocast,
+           repr(sorted(fusion.items())), repr(sorted(range_gate.items())), params.flip_test)
+    if key not in _LOADED:
+        _LOADED.clear()  # one network at a time
+        _LOADED[key] = ModelBackend.from_checkpoint(
+            checkpoint, device=params.device, autocast=params.autocast, fusion=fusion, range_gate=range_gate,
+            flip_test=params.flip_test,
+        )
+    return _LOADED[key]
 
 
 def check_params(params: Mapping[str, Any]) -> InferParams:
