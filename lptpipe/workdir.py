@@ -155,10 +155,15 @@ def execute(
     scenes: Sequence[str] | None = None,
     show_progress: bool = True,
     digests: DigestCache | None = None,
+    executor: str = "local",
+    ray_address: str | None = None,
+    retries: int = 1,
 ) -> RunResult:
     """Run the pipeline of `lptpipe_stages.STAGES` with the recorded settings; returns the runner's RunResult.
     jobs, threads: override the recorded ones (None: as recorded; threads recorded as None: automatic).
-    digests: a DigestCache that already holds the raw inputs' digests (None: a new one)."""
+    digests: a DigestCache that already holds the raw inputs' digests (None: a new one).
+    executor, ray_address, retries: where the scenes run (lptpipe.pipeline.runner.run_pipeline); with Ray every node
+    must see the work dir and the dataset root."""
     return run_pipeline(
         STAGES,
         list(scenes if scenes is not None else settings.scenes),
@@ -171,6 +176,10 @@ def execute(
         only_stage=only_stage,
         show_progress=show_progress,
         digests=digests,
+        executor=executor,
+        ray_address=ray_address,
+        retries=retries,
+        shared_paths=(Path(settings.dataroot),),
     )
 
 

@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from lptpipe.pipeline.executors import EXECUTOR_HELP, LOCAL, RAY_ADDRESS_HELP, RETRIES_HELP
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
 
@@ -20,6 +21,9 @@ def resume(
         typer.Option("--threads", min=1, help="torch, numba and BLAS threads per worker (default: as the run was "
                      "started; for a run without --threads, the CPUs this process may use divided by --jobs)."),
     ] = None,
+    executor: Annotated[str, typer.Option("--executor", help=EXECUTOR_HELP)] = LOCAL,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", help=RAY_ADDRESS_HELP)] = None,
+    retries: Annotated[int, typer.Option("--retries", min=0, help=RETRIES_HELP)] = 1,
     quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
     progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
     from_stage: Annotated[
@@ -42,7 +46,8 @@ def resume(
     settings = load_settings(work)
     check_checkpoint_fits(settings.checkpoint, settings.params())
     result = execute(work, settings, jobs=jobs, threads=threads, from_stage=from_stage,
-                     show_progress=show_bars(progress, quiet))
+                     show_progress=show_bars(progress, quiet), executor=executor, ray_address=ray_address,
+                     retries=retries)
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)

@@ -10,6 +10,7 @@ import typer
 from lptpipe.data.tables import ALLOW_SYMLINKS_HELP
 from lptpipe.errors import ConfigError
 from lptpipe.paths import check_not_precious
+from lptpipe.pipeline.executors import EXECUTOR_HELP, LOCAL, RAY_ADDRESS_HELP, RETRIES_HELP
 from lptpipe.pipeline.params import METHOD_DEFAULTS_HELP
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 from lptpipe.pipeline.threads import THREADS_HELP
@@ -46,6 +47,9 @@ def run(
     ] = None,
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Scenes processed in parallel (worker processes).")] = 1,
     threads: Annotated[int | None, typer.Option("--threads", min=1, help=THREADS_HELP)] = None,
+    executor: Annotated[str, typer.Option("--executor", help=EXECUTOR_HELP)] = LOCAL,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", help=RAY_ADDRESS_HELP)] = None,
+    retries: Annotated[int, typer.Option("--retries", min=0, help=RETRIES_HELP)] = 1,
     set_: Annotated[
         list[str] | None,
         typer.Option("--set", help="Override a stage parameter, e.g. --set backproject.k=7 (repeatable)."),
@@ -125,7 +129,8 @@ def run(
     if line and not quiet:
         typer.echo(line, err=True)
     result = execute(work, settings, jobs=jobs, threads=threads, from_stage=from_stage, only_stage=only_stage,
-                     scenes=scenes, show_progress=show_bars(progress, quiet), digests=digests)
+                     scenes=scenes, show_progress=show_bars(progress, quiet), digests=digests, executor=executor,
+                     ray_address=ray_address, retries=retries)
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)

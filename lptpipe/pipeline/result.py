@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 
 RAN = "ran"
@@ -29,6 +30,7 @@ class SceneResult:
     stages: tuple[StageOutcome, ...] = ()
     error: str | None = None  # the scene could not be processed at all (e.g. locked by another run)
     traceback: str | None = None
+    node: str | None = None  # where a Ray worker ran it ("host (pid N)"); None for the local executor
 
     @property
     def ok(self) -> bool:
@@ -110,6 +112,9 @@ class RunResult:
         parallelism = self.parallelism()
         if parallelism is not None:
             lines.append(parallelism)
+        nodes = Counter(s.node for s in self.scenes if s.node is not None)
+        if nodes:
+            lines.append("on Ray: " + "; ".join(f"{node}: {n} scene(s)" for node, n in sorted(nodes.items())))
         failures = self.failures()
         if failures:
             lines.append("failures:")

@@ -19,6 +19,7 @@ from typing import Any
 from tqdm import tqdm
 
 from lptpipe.errors import ConfigError
+from lptpipe.pipeline.executors import EXECUTORS, LOCAL, RAY
 from lptpipe.pipeline.fingerprint import DigestCache
 from lptpipe.pipeline.graph import StageGraph
 from lptpipe.pipeline.plan import ScenePlan, check_param_sections, check_stage_params, plan_scene
@@ -43,6 +44,10 @@ def run_pipeline(
     show_progress: bool = True,
     digests: DigestCache | None = None,
     threads: int | None = None,
+    executor: str = LOCAL,
+    ray_address: str | None = None,
+    retries: int = 1,
+    shared_paths: Sequence[Path] = (),
 ) -> RunResult:
     """Run `stages` (in order) for every scene; outputs go to <work_dir>/<scene>/<stage>.parquet.
 
@@ -55,6 +60,9 @@ def run_pipeline(
     from_stage: rerun that stage and everything downstream of it even if up to date.
     only_stage: run only that stage (rerun), if its upstream outputs are done and current.
     digests: the raw-input digest memo; pass one to share it between calls (e.g. run then status).
+    executor: "local" (this process, or a pool of `jobs` worker processes) or "ray" (`jobs` Ray actors, on the cluster
+      at ray_address or on a Ray started here; lptpipe.pipeline.ray_executor); with Ray, a worker that dies mid-scene
+      gives its scene to another up to `retries` times, and every node must see the work dir and `shared_paths`.
     Raises ConfigError for a bad call (unknown stage, missing parameter section, a parameter a stage's
     check refuses, bad scene name), before any scene runs;
     failures of scenes are reported in the result, never raised.
@@ -72,10 +80,15 @@ def run_pipeline(
     duplicates = sorted(name for name, n in Counter(scenes).items() if n > 1)
     if duplicates:
         raise ConfigError(f"scenes listed more than once: {', '.join(duplicates)}")
-    workers = min(jobs, len(scenes)) if jobs > 1 and len(scenes) > 1 else 1
+    if executor not in EXECUTORS:
+        raise ConfigError(f"unknown executor {executor!r}; known: {', '.join(EXECUTORS)}")
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise ConfigError(f"retries must be a non-negative integer, got {retries!r}")
+    on_ray = executor == RAY
+    workers = min(jobs, len(scenes)) if (jobs > 1 or on_ray) and len(scenes) > 1 else 1
     cpus = available_cpus()
     threads = threads_per_worker(workers, threads, cpus)
-    if workers > 1:
+    if workers > 1 or on_ray:
         check_picklable(graph, resources)
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -99,7 +112,13 @@ def run_pipeline(
             bar.set_postfix(failed=failed)
 
     try:
-        if workers == 1:
+        if on_ray:
+            from lptpipe.pipeline.ray_executor import run_on_ray
+
+            gpus = 1.0 if str(params.get("infer", {}).get("device", "cpu")).startswith("cuda") else 0.0
+            run_on_ray(workers, graph, work_dir, selection, resources, plans(), collect, threads=threads,
+                       address=ray_address, retries=retries, shared_paths=shared_paths, num_gpus=gpus)
+        elif workers == 1:
             progress = tqdm_progress if show_progress else quiet_progress
             with threads_applied(threads):
                 for plan in plans():
