@@ -29,7 +29,7 @@ from lptpipe.pipeline.progress import quiet_progress
 from lptpipe.pipeline.result import SceneResult
 from lptpipe.pipeline.scene import run_scene
 from lptpipe.pipeline.stage import Stage
-from lptpipe.pipeline.threads import apply_threads
+from lptpipe.pipeline.threads import apply_threads, thread_env
 
 RAY_EXTRA_HINT = "pip install -e '.[ray]' (Ray 2.60)"
 MARKER_PREFIX = ".lptpipe-ray-check-"
@@ -112,7 +112,10 @@ def run_on_ray(
         except (ConnectionError, RuntimeError, ValueError) as e:
             raise ConfigError(f"--ray-address {address}: cannot join the Ray cluster ({e})") from None
         started_here = True
-    remote = ray.remote(num_cpus=1, num_gpus=num_gpus, max_restarts=0)(SceneActor)
+    # The thread variables in the actor's environment from its start, as a pool worker has them: torch and the BLAS
+    # libraries read them at import, and their thread count decides the scores' last bits.
+    remote = ray.remote(num_cpus=1, num_gpus=num_gpus, max_restarts=0,
+                        runtime_env={"env_vars": thread_env(threads)})(SceneActor)
     token = uuid.uuid4().hex
     marker = Path(work_dir) / f"{MARKER_PREFIX}{token}"
     actors: list[Any] = []

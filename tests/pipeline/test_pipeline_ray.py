@@ -64,6 +64,18 @@ def test_ray_and_the_local_pool_write_the_same_bytes(local_ray, pool_run, mini_r
     assert not list((tmp_path / "ray").glob(".lptpipe-ray-check-*"))  # the storage marker is gone
 
 
+@pytest.mark.slow
+def test_the_network_on_ray_writes_the_pools_bytes(local_ray, mini_root: Path, tmp_path: Path) -> None:
+    # The scores' last bits depend on the threads torch and the BLAS libraries start with: an actor gets the pool
+    # worker's thread variables in its environment from its start.
+    for executor in ("local", "ray"):
+        code, output = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--split", SPLIT, "--work",
+                           tmp_path / executor, "--backend", "model", "--jobs", 2, "--quiet", "--executor", executor)
+        assert code == 0, output
+    pool = _stage_files(tmp_path / "local")
+    assert len(pool) >= 12 and _stage_files(tmp_path / "ray") == pool
+
+
 def _kill_a_running_scene(killed: list[int]) -> threading.Thread:
     """A thread that SIGKILLs the first Ray worker process it finds running a scene (its process title)."""
     def hunt() -> None:
