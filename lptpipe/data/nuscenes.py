@@ -2,8 +2,10 @@
 
 It indexes the JSON tables once, keeps only what LiDAR panoptic tracking needs (the LIDAR_TOP
 records), and reads scans and labels lazily, one scan at a time. The LIDAR_TOP index of a version is
-cached beside the user's other caches, keyed by the tables' sizes and modification times, so the
-second opening of trainval takes well under a second instead of re-parsing sample_data.json.
+cached beside the user's other caches (or where the caller says: a work dir every Ray node sees), keyed by the
+tables' sizes and modification times, so the second opening of trainval takes well under a second instead of
+re-parsing sample_data.json for two minutes. The cache is a folder with one file per scene: a worker that runs a
+few scenes of trainval reads those scenes' entries, not the 140 MB of the whole index.
 Every problem with the data is a DatasetError that names the file and what is wrong: every field the reader
 uses is checked when the index is built (lptpipe/data/tables.py), so a malformed table is refused at opening,
 in one line naming the table, the record and the field, and never turns into a KeyError later.
@@ -15,6 +17,8 @@ import hashlib
 import json
 import logging
 import os
+import shutil
+import socket
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +26,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from lptpipe.atomic import atomic_write_text
 from lptpipe.config_files import official_splits
 from lptpipe.data.npz import MissingKeyError, read_npz_array
 from lptpipe.data.tables import ALLOW_SYMLINKS_OPTION, Table, check_chains
@@ -36,7 +39,9 @@ POINT_COLUMNS = 5  # x, y, z, intensity, ring index
 POINT_BYTES = POINT_COLUMNS * 4
 VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
 REQUIRED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "category")
-INDEX_FORMAT = 2  # 2: the tables checked field by field (tables.py); an index of format 1 may hold what 2 refuses
+# 3: a folder of one file per scene; 2: the tables checked field by field (tables.py), where 1 may hold what 2 refuses
+INDEX_FORMAT = 3
+INDEX_META = "index.json"
 
 
 @dataclass(frozen=True)
@@ -382,6 +387,31 @@ def _build_index(dataroot: Path, version: str, allow_outside: bool = False) -> d
     }
 
 
+def _scene_file(position: int) -> str:
+    # By position, not name: a scene's name comes from the tables and need not be a safe file name.
+    return f"scene-{position:05d}.json"
+
+
+def _write_index_cache(folder: Path, meta: dict[str, Any], entries: dict[str, Any]) -> None:
+    """The cache folder, complete or not at all: written beside it and renamed into place; where another process
+    got there first, its folder (of the same tables) stays."""
+    # The host too: two nodes writing the same shared cache folder may have processes of the same pid.
+    tmp = folder.with_name(f"{folder.name}.tmp-{socket.gethostname()}-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        for i, (name, entry) in enumerate(entries.items()):
+            (tmp / _scene_file(i)).write_text(json.dumps({"name": name, **entry}), encoding="utf-8")
+        (tmp / INDEX_META).write_text(json.dumps(meta), encoding="utf-8")
+        try:
+            os.rename(tmp, folder)
+        except OSError:
+            if not (folder / INDEX_META).is_file():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 class NuScenesReader:
     """The LIDAR_TOP view of one nuScenes version on disk.
 
@@ -397,9 +427,10 @@ class NuScenesReader:
     index_cache_loads: ClassVar[int] = 0
 
     def __init__(self, dataroot: str | Path, version: str, *, use_cache: bool = True,
-                 allow_symlinks_outside: bool = False) -> None:
+                 allow_symlinks_outside: bool = False, cache_root: str | Path | None = None) -> None:
         """allow_symlinks_outside: accept file names that a symbolic link inside the root takes out of it (a
-        samples/ folder kept on another disk); an absolute file name or one with '..' is refused all the same."""
+        samples/ folder kept on another disk); an absolute file name or one with '..' is refused all the same.
+        cache_root: the folder of the index cache (default: $LPTPIPE_CACHE, else the user's cache folder)."""
         self.dataroot = Path(dataroot)
         self.version = version
         self.allow_symlinks_outside = allow_symlinks_outside
@@ -411,48 +442,78 @@ class NuScenesReader:
         table_dir = self.dataroot / version
         if not table_dir.is_dir():
             raise DatasetError(table_dir, f"table folder of version {version} not found under the dataset root")
-        self._index = self._load_index(use_cache)
+        root = Path(cache_root) if cache_root is not None else _cache_root()
+        self._cache_dir: Path | None = root / f"index-{_tables_key(table_dir, allow_symlinks_outside)}" \
+            if use_cache else None
+        self._entries: dict[str, Any] = {}  # scene name -> its index entry, as read
+        self._meta = self._load_meta()
+        self._position = {name: i for i, name in enumerate(self._meta["scenes"])}
 
-    def _load_index(self, use_cache: bool) -> dict[str, Any]:
-        table_dir = self.dataroot / self.version
-        cache_file = _cache_root() / f"index-{_tables_key(table_dir, self.allow_symlinks_outside)}.json"
-        if use_cache and cache_file.exists():
+    def _load_meta(self) -> dict[str, Any]:
+        if self._cache_dir is not None:
             try:
-                with open(cache_file) as f:
-                    index = json.load(f)
-                if (isinstance(index, dict) and index.get("format") == INDEX_FORMAT
-                        and index.get("version") == self.version):
-                    NuScenesReader.index_cache_loads += 1
-                    return index
-            except (OSError, json.JSONDecodeError):
-                log.warning("%s: unreadable index cache, rebuilding it", cache_file)
+                meta = json.loads((self._cache_dir / INDEX_META).read_text(encoding="utf-8"))
+            except FileNotFoundError:
+                return self._build()
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+                meta = None
+            if (isinstance(meta, dict) and meta.get("format") == INDEX_FORMAT and meta.get("version") == self.version
+                    and isinstance(meta.get("scenes"), list)):
+                NuScenesReader.index_cache_loads += 1
+                return meta
+            log.warning("%s: unreadable index cache, rebuilding it", self._cache_dir)
+            shutil.rmtree(self._cache_dir, ignore_errors=True)  # else the rebuilt one could not take its place
+        return self._build()
+
+    def _build(self) -> dict[str, Any]:
+        """Index the tables, keep every scene's entry in memory and (with a cache) write the cache folder."""
         index = _build_index(self.dataroot, self.version, self.allow_symlinks_outside)
         NuScenesReader.index_builds += 1
-        if use_cache:
+        entries = index.pop("scenes")
+        meta = {**index, "scenes": list(entries)}
+        self._entries = entries
+        if self._cache_dir is not None:
             try:
-                cache_file.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_text(cache_file, json.dumps(index), tmp=cache_file.with_suffix(f".tmp{os.getpid()}"))
+                _write_index_cache(self._cache_dir, meta, entries)
             except OSError as e:
-                log.warning("%s: cannot write the index cache (%s); continuing without it", cache_file, e)
-        return index
+                log.warning("%s: cannot write the index cache (%s); continuing without it", self._cache_dir, e)
+        return meta
+
+    def _scene_entry(self, name: str) -> dict[str, Any]:
+        """The index entry of a scene the index holds, read from the cache on first use."""
+        entry = self._entries.get(name)
+        if entry is None:
+            path = self._cache_dir / _scene_file(self._position[name]) if self._cache_dir is not None else None
+            try:
+                entry = json.loads(path.read_text(encoding="utf-8")) if path is not None else None
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+                entry = None
+            if not (isinstance(entry, dict) and entry.pop("name", None) == name):
+                log.warning("%s: the index cache lacks or garbles scene %s, rebuilding it", self._cache_dir, name)
+                if self._cache_dir is not None:
+                    shutil.rmtree(self._cache_dir, ignore_errors=True)
+                self._build()
+                return self._entries[name]
+            self._entries[name] = entry
+        return entry
 
     @property
     def scene_names(self) -> tuple[str, ...]:
         """Scene names in scene.json order."""
-        return tuple(self._index["scenes"])
+        return tuple(self._meta["scenes"])
 
     @property
     def has_panoptic(self) -> bool:
-        return bool(self._index["has_panoptic"])
+        return bool(self._meta["has_panoptic"])
 
     @property
     def has_lidarseg(self) -> bool:
-        return bool(self._index["has_lidarseg"])
+        return bool(self._meta["has_lidarseg"])
 
     @property
     def categories(self) -> list[dict[str, Any]]:
         """category.json's records as [{'name', 'index'}], in table order."""
-        return list(self._index["categories"])
+        return list(self._meta["categories"])
 
     def split_scene_names(self, split: str) -> list[str]:
         """The scenes of an official split that this version holds, in the devkit's evaluation order."""
@@ -462,7 +523,7 @@ class NuScenesReader:
                 self.dataroot / self.version,
                 f"unknown split {split!r}; the official splits are {', '.join(sorted(splits))}",
             )
-        present = set(self._index["scenes"])
+        present = set(self._position)
         names = [s for s in splits[split] if s in present]
         if not names:
             raise DatasetError(self.dataroot / self.version, f"version {self.version} holds no scene of split {split}")
@@ -487,15 +548,19 @@ class NuScenesReader:
         return names
 
     def scene(self, name: str) -> Scene:
-        entry = self._index["scenes"].get(name)
-        if entry is None:
+        if name not in self._position:
             raise DatasetError(self.dataroot / self.version / "scene.json", f"no scene named {name!r}")
+        entry = self._scene_entry(name)
         return Scene(
             name=name,
             token=entry["token"],
             keyframes=tuple(self._scan(k) for k in entry["keyframes"]),
             sweeps=tuple(tuple(self._scan(s) for s in group) for group in entry["sweeps"]),
         )
+
+    def index_entries(self) -> dict[str, Any]:
+        """Every scene's index entry by name (reads the whole cache): to compare two readers' indexes."""
+        return {name: self._scene_entry(name) for name in self.scene_names}
 
     def scenes(self, names: list[str] | None = None) -> Iterator[Scene]:
         for name in names if names is not None else self.scene_names:
@@ -515,6 +580,29 @@ class NuScenesReader:
             panoptic_path=root / e["panoptic"] if e["panoptic"] else None,
             lidarseg_path=root / e["lidarseg"] if e["lidarseg"] else None,
         )
+
+
+def share_index(dataroot: str | Path, version: str, cache_root: str | Path, *,
+                allow_symlinks_outside: bool = False) -> Path:
+    """Make the index cache of these tables present under `cache_root` (a folder that other machines see, for their
+    readers' cache_root), copied from this user's cache where it is there, else built; returns its folder."""
+    table_dir = Path(dataroot) / version
+    name = f"index-{_tables_key(table_dir, allow_symlinks_outside)}"
+    folder = Path(cache_root) / name
+    mine = _cache_root() / name
+    if not (folder / INDEX_META).is_file() and (mine / INDEX_META).is_file():
+        tmp = folder.with_name(f"{name}.tmp-{socket.gethostname()}-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            shutil.copytree(mine, tmp)
+            os.rename(tmp, folder)
+        except OSError:
+            if not (folder / INDEX_META).is_file():
+                raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    NuScenesReader(dataroot, version, allow_symlinks_outside=allow_symlinks_outside, cache_root=cache_root)
+    return folder
 
 
 def check_scene_names(reader: NuScenesReader, scenes: Sequence[str]) -> None:

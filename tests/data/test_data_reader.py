@@ -133,7 +133,7 @@ def test_index_cache_spares_the_second_open_the_build(mini_root, tmp_path, monke
     builds, loads = _index_counts()
     first = NuScenesReader(mini_root, "v1.0-mini")
     assert _index_counts() == (builds + 1, loads)  # an empty cache: built once, and written
-    assert list((tmp_path / "cache").glob("index-*.json"))
+    assert list((tmp_path / "cache").glob("index-*/index.json"))
     second = NuScenesReader(mini_root, "v1.0-mini")
     assert _index_counts() == (builds + 1, loads + 1)  # read from the cache, not built again
     assert second.scene_names == first.scene_names
@@ -315,7 +315,7 @@ def test_a_field_the_reader_does_not_use_may_be_anything(broken_copy, mini_reade
     _edit_table(root, "scene", lambda r: [rec.update(description=None, log_token=7, fuzz=[1]) for rec in r])
     _edit_table(root, "sample_data", lambda r: [rec.pop("fileformat") for rec in r])
     reader = NuScenesReader(root, "v1.0-mini", use_cache=False)
-    assert reader._index["scenes"] == mini_reader._index["scenes"]
+    assert reader.index_entries() == mini_reader.index_entries()
 
 
 @pytest.mark.parametrize("table", sorted(FIELDS))
@@ -427,6 +427,36 @@ def test_the_index_cache_follows_the_tables(broken_copy, tmp_path, monkeypatch):
     # An index built with symbolic links allowed out of the root is its own: it never serves a reader without.
     NuScenesReader(root, "v1.0-mini", allow_symlinks_outside=True)
     assert _index_counts() == (builds + 2, loads + 1)
+
+
+
+def test_the_index_cache_holds_a_file_per_scene_and_a_reader_reads_only_its_scenes(mini_root, tmp_path, caplog):
+    cache = tmp_path / "elsewhere"  # where the caller puts it (a work dir every Ray node sees), not $LPTPIPE_CACHE
+    built = NuScenesReader(mini_root, "v1.0-mini", cache_root=cache)
+    folder = next(cache.glob("index-*"))
+    names = built.scene_names
+    scene_files = [f"scene-{i:05d}.json" for i in range(len(names))]
+    assert sorted(p.name for p in folder.iterdir()) == ["index.json", *scene_files]
+    assert not list(cache.glob("*.tmp*"))
+    builds, loads = _index_counts()
+    worker = NuScenesReader(mini_root, "v1.0-mini", cache_root=cache)
+    assert _index_counts() == (builds, loads + 1) and worker._entries == {}  # the names only, until a scene is asked
+    scene = worker.scene("scene-0916")
+    assert list(worker._entries) == ["scene-0916"]
+    assert [s.token for s in scene.keyframes] == [s.token for s in built.scene("scene-0916").keyframes]
+    assert worker.index_entries() == built.index_entries()
+    # A scene's file damaged after the names were read: rebuilt from the tables, with a warning, never a wrong scene.
+    (folder / f"scene-{names.index('scene-0103'):05d}.json").write_text('{"name": "scene-0103", "token": "x"')
+    late = NuScenesReader(mini_root, "v1.0-mini", cache_root=cache)
+    with caplog.at_level("WARNING", logger="lptpipe.data"):
+        assert late.scene("scene-0103").token == built.scene("scene-0103").token
+    assert _index_counts()[0] == builds + 1 and "lacks or garbles scene scene-0103" in caplog.text
+    assert NuScenesReader(mini_root, "v1.0-mini", cache_root=cache).index_entries() == built.index_entries()
+    (folder / "index.json").write_text("[]")  # the names damaged: rebuilt, and the next reader loads the new one
+    builds, loads = _index_counts()
+    assert NuScenesReader(mini_root, "v1.0-mini", cache_root=cache).scene_names == names
+    assert NuScenesReader(mini_root, "v1.0-mini", cache_root=cache).scene_names == names
+    assert _index_counts() == (builds + 1, loads + 1)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -56,7 +56,7 @@ REFUSED, LOADS, LOADS_OTHERWISE, EITHER = "refused", "loads", "loads otherwise",
 class Pristine:
     root: Path
     tables: dict[str, list[dict[str, Any]]]  # every table of the version, as parsed
-    index: dict[str, Any]  # NuScenesReader(root)._index
+    index: dict[str, Any]  # NuScenesReader(root).index_entries()
 
 
 @pytest.fixture(scope="module")
@@ -66,9 +66,9 @@ def pristine(tmp_path_factory: pytest.TempPathFactory) -> Pristine:
     root = make_dataset(tmp_path_factory.mktemp("fuzz") / "nuscenes", version=VERSION, seed=0, scenes=2,
                         keyframes=3, sweeps=True)
     tables = {p.stem: json.loads(p.read_text()) for p in (root / VERSION).glob("*.json")}
-    index = NuScenesReader(root, VERSION, use_cache=False)._index
-    assert sum(len(e["keyframes"]) for e in index["scenes"].values()) == 6
-    assert sum(len(g) for e in index["scenes"].values() for g in e["sweeps"]) > 0  # the sweep chains are there
+    index = NuScenesReader(root, VERSION, use_cache=False).index_entries()
+    assert sum(len(e["keyframes"]) for e in index.values()) == 6
+    assert sum(len(g) for e in index.values() for g in e["sweeps"]) > 0  # the sweep chains are there
     return Pristine(root, tables, index)
 
 
@@ -451,7 +451,7 @@ def test_damaged_dataset(seed: int, pristine: Pristine, tmp_path: Path) -> None:
         for words in case.says:
             assert words in str(errors[0]), f"{words!r} not in {errors[0]}"
     if reader is not None and case.scan is None and case.expect == LOADS:
-        assert reader._index["scenes"] == pristine.index["scenes"]
+        assert reader.index_entries() == pristine.index
     if case.invalid_points is not None:
         cloud, problem = results[1]
         assert problem is None and cloud.num_invalid == case.invalid_points
