@@ -8,8 +8,9 @@ A stage's entry has one of four statuses:
   damaged  it was done, but its output's bytes no longer have the recorded sha256 (found by a run about to
            read it, `lptpipe status --verify`, submit or eval); `error` says what was found. The next run
            redoes it and every stage after it.
-A stage that never ran has no entry. "Stale" is not stored: it is a done entry whose fingerprint
-differs from the one the current stages, parameters and inputs give (see status.py).
+Each entry also says where the stage ran: the executor, the host and, on Ray, the node's id (None in manifests
+written before lptpipe recorded them). A stage that never ran has no entry. "Stale" is not stored: it is a done
+entry whose fingerprint differs from the one the current stages, parameters and inputs give (see status.py).
 The file is rewritten whole through a temporary file and os.replace, so it is never half written.
 """
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import json
 import re
+import socket
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +39,21 @@ STATUSES = (STATUS_RUNNING, STATUS_DONE, STATUS_FAILED, STATUS_DAMAGED)
 SHA256_HEX = re.compile(r"^[0-9a-f]{64}$")
 
 
+@dataclass(frozen=True)
+class Placement:
+    """Where a scene's stages run: the executor (lptpipe.pipeline.executors), the host, and on Ray the node's id
+    (several Ray nodes can share a host)."""
+
+    executor: str
+    host: str = field(default_factory=socket.gethostname)
+    node: str | None = None
+
+    def describe(self, pid: int) -> str:
+        """'host (pid N)', with the Ray node's id where there is one: how the summary names a worker."""
+        node = f"node {self.node[:12]}, " if self.node else ""
+        return f"{self.host} ({node}pid {pid})"
+
+
 @dataclass
 class StageRecord:
     status: str
@@ -54,6 +71,9 @@ class StageRecord:
     traceback: str | None = None
     notes: list[str] = field(default_factory=list)
     output_sha256: str | None = None  # of the output file's bytes, when done; None: written before it was recorded
+    executor: str | None = None  # Placement's fields; None: written before lptpipe recorded them
+    host: str | None = None
+    node: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -71,6 +91,8 @@ class StageRecord:
         # The fields that name and check its output file: a garbled value must not reach a path or a comparison.
         if not isinstance(record.output, str) or not (record.rows is None or type(record.rows) is int):
             raise WorkFileError(path, f"entry of stage {stage!r} has a malformed output or rows field")
+        if not all(v is None or isinstance(v, str) for v in (record.executor, record.host, record.node)):
+            raise WorkFileError(path, f"entry of stage {stage!r} has a malformed executor, host or node field")
         if not (record.output_sha256 is None or (isinstance(record.output_sha256, str)
                                                  and SHA256_HEX.match(record.output_sha256))):
             raise WorkFileError(path, f"entry of stage {stage!r} has a malformed output_sha256 field")

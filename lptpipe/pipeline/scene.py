@@ -27,6 +27,7 @@ from typing import Any
 from lptpipe.atomic import commit_file, describe_os_error, is_write_refused
 from lptpipe.errors import ConfigError, LptpipeError
 from lptpipe.pipeline.errors import SceneLockedError, StageOutputError, WorkFileError, describe_error
+from lptpipe.pipeline.executors import LOCAL
 from lptpipe.pipeline.graph import Selection, StageGraph
 from lptpipe.pipeline.lock import SceneLock
 from lptpipe.pipeline.manifest import (
@@ -35,6 +36,7 @@ from lptpipe.pipeline.manifest import (
     STATUS_DONE,
     STATUS_FAILED,
     STATUS_RUNNING,
+    Placement,
     SceneManifest,
     StageRecord,
 )
@@ -106,7 +108,7 @@ def upstream_not_ready(stage: Stage, plan: ScenePlan, manifest: SceneManifest) -
     return None
 
 
-def _record(stage: Stage, plan: StagePlan, status: str) -> StageRecord:
+def _record(stage: Stage, plan: StagePlan, status: str, placement: Placement) -> StageRecord:
     return StageRecord(
         status=status,
         fingerprint=plan.fingerprint,
@@ -117,6 +119,9 @@ def _record(stage: Stage, plan: StagePlan, status: str) -> StageRecord:
         started=utc_now(),
         output=stage.output_name,
         pid=os.getpid(),
+        executor=placement.executor,
+        host=placement.host,
+        node=placement.node,
     )
 
 
@@ -127,10 +132,11 @@ def run_stage(
     scene: str,
     resources: Any,
     progress: ProgressFn,
+    placement: Placement,
 ) -> StageOutcome:
     """Run one stage and move its output into place; a stage that raises is recorded as failed."""
     scene_dir = manifest.path.parent
-    record = _record(stage, plan, STATUS_RUNNING)
+    record = _record(stage, plan, STATUS_RUNNING, placement)
     manifest.stages[stage.name] = record
     manifest.save()
     tmp = scene_dir / stage.temp_name
@@ -237,7 +243,7 @@ def record_damage(scene_dir: Path, scene: str, stages: Iterable[str]) -> dict[st
         return None
 
 
-def _planning_failure(stage: Stage, plan: StagePlan, manifest: SceneManifest) -> StageOutcome:
+def _planning_failure(stage: Stage, plan: StagePlan, manifest: SceneManifest, placement: Placement) -> StageOutcome:
     """A stage whose inputs cannot be listed or read fails this run. Its entry records the failure, but for a
     done entry whose output is intact: that output and its fingerprint are still good, and replacing the entry
     would rerun the stage once the inputs are back (a dataset moved away and back) although nothing changed. A damaged
@@ -247,7 +253,7 @@ def _planning_failure(stage: Stage, plan: StagePlan, manifest: SceneManifest) ->
         output_intact(old, manifest.path.parent)
     if intact or (old is not None and old.status == STATUS_DAMAGED):
         return StageOutcome(stage.name, FAILED, plan.error)
-    record = _record(stage, plan, STATUS_FAILED)
+    record = _record(stage, plan, STATUS_FAILED, placement)
     record.error = plan.error
     record.traceback = plan.traceback
     record.duration_s = 0.0
@@ -265,6 +271,7 @@ def _run_stages(
     progress: ProgressFn,
     outcomes: list[StageOutcome],
     tracebacks: list[str],
+    placement: Placement,
 ) -> None:
     """Appends each considered stage's outcome to `outcomes`, and to `tracebacks` those the manifest does not keep."""
     scene_dir = manifest.path.parent
@@ -283,7 +290,7 @@ def _run_stages(
             continue
         if stage_plan.error is not None:
             root_cause[stage.name] = stage.name
-            outcome = _planning_failure(stage, stage_plan, manifest)
+            outcome = _planning_failure(stage, stage_plan, manifest, placement)
             if stage_plan.traceback is not None and not outcome.has_traceback:
                 # Its done entry was kept, so the summary is the only place left for the traceback.
                 tracebacks.append(f"planning stage {stage.name!r}:\n{stage_plan.traceback}")
@@ -303,7 +310,7 @@ def _run_stages(
             continue
         previous = manifest.get(stage.name)
         damage = previous.error if previous is not None and previous.status == STATUS_DAMAGED else None
-        outcome = run_stage(stage, stage_plan, manifest, plan.scene, resources, progress)
+        outcome = run_stage(stage, stage_plan, manifest, plan.scene, resources, progress, placement)
         if damage is not None:
             found = "recorded" if recorded_damage.get(stage.name) == damage else "found before it was read"
             note = f"rebuilt, with the stages after it: its output was damaged ({found}: {damage})"
@@ -320,8 +327,11 @@ def run_scene(
     selection: Selection,
     resources: Any,
     progress: ProgressFn = quiet_progress,
+    placement: Placement | None = None,
 ) -> SceneResult:
-    """Run the selected stages of one planned scene; never raises for a failure of the scene itself."""
+    """Run the selected stages of one planned scene; never raises for a failure of the scene itself.
+    placement: where it runs, for the manifest (default: this host, the local executor)."""
+    placement = placement if placement is not None else Placement(LOCAL)
     outcomes: list[StageOutcome] = []
     tracebacks: list[str] = []
     try:
@@ -333,7 +343,7 @@ def run_scene(
         with SceneLock(scene_dir, plan.scene):
             remove_stray_temps(scene_dir)
             manifest = SceneManifest.load(scene_dir, plan.scene)
-            _run_stages(graph, plan, manifest, selection, resources, progress, outcomes, tracebacks)
+            _run_stages(graph, plan, manifest, selection, resources, progress, outcomes, tracebacks, placement)
     except SceneLockedError as e:
         return SceneResult(plan.scene, tuple(outcomes), error=str(e))
     except OSError as e:  # the scene's folder, lock or manifest: a read-only or full disk; its path says where
