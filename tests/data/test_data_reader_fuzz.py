@@ -287,14 +287,14 @@ def table_case(rng: random.Random, pristine: Pristine, table: str, damage: str) 
 
 
 def _scan_bytes(pristine: Pristine, scene: str, i: int, sweep: bool) -> tuple[str, bytes]:
-    entry = pristine.index["scenes"][scene]
+    entry = pristine.index[scene]
     rec = entry["sweeps"][i][-1] if sweep else entry["keyframes"][i]
     return rec["filename"], (pristine.root / rec["filename"]).read_bytes()
 
 
 def file_case(rng: random.Random, pristine: Pristine, kind: str, damage: str) -> Case:
-    scene = rng.choice(sorted(pristine.index["scenes"]))
-    entry = pristine.index["scenes"][scene]
+    scene = rng.choice(sorted(pristine.index))
+    entry = pristine.index[scene]
     sweep = kind == "sweep"
     i = rng.choice([k for k, g in enumerate(entry["sweeps"]) if g]) if sweep else rng.randrange(len(entry["keyframes"]))
     where = {"scan": (scene, i), "sweep": sweep}
