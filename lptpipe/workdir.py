@@ -11,9 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from lptpipe.data.nuscenes import NuScenesReader, scan_point_count
+from lptpipe.data.nuscenes import NuScenesReader, scan_point_count, share_index
 from lptpipe.errors import LptpipeError
 from lptpipe.pipeline.errors import WorkFileError
+from lptpipe.pipeline.executors import RAY
 from lptpipe.pipeline.fingerprint import DigestCache
 from lptpipe.pipeline.manifest import STATUS_DONE, SceneManifest
 from lptpipe.pipeline.parquet_io import RowGroupReader, column_numpy
@@ -139,9 +140,14 @@ class WorkDirPredictions:
         return self._labels[lidar_token]
 
 
-def pipeline_resources(settings: RunSettings) -> PipelineResources:
+# Where a run on Ray keeps the dataset's index for its workers: in the work dir, which every node sees.
+SHARED_INDEX_DIR = ".lptpipe-index"
+
+
+def pipeline_resources(settings: RunSettings, index_cache: Path | None = None) -> PipelineResources:
     return PipelineResources(dataroot=settings.dataroot, version=settings.version, checkpoint=settings.checkpoint,
-                             allow_symlinks_outside=settings.allow_symlinks_outside)
+                             allow_symlinks_outside=settings.allow_symlinks_outside,
+                             index_cache=str(index_cache) if index_cache is not None else None)
 
 
 def execute(
@@ -155,21 +161,32 @@ def execute(
     scenes: Sequence[str] | None = None,
     show_progress: bool = True,
     digests: DigestCache | None = None,
-    executor: str = "local",
+    executor: str | None = None,
     ray_address: str | None = None,
     retries: int = 1,
+    verbose: bool = False,
 ) -> RunResult:
     """Run the pipeline of `lptpipe_stages.STAGES` with the recorded settings; returns the runner's RunResult.
     jobs, threads: override the recorded ones (None: as recorded; threads recorded as None: automatic).
     digests: a DigestCache that already holds the raw inputs' digests (None: a new one).
     executor, ray_address, retries: where the scenes run (lptpipe.pipeline.runner.run_pipeline); with Ray every node
-    must see the work dir and the dataset root."""
+    must see the work dir and the dataset root. executor None: as recorded, and so is the address when the executor
+    is the recorded one and none is given. verbose: a line per scene as it finishes."""
+    if executor is None:
+        executor = settings.executor
+    if ray_address is None and executor == settings.executor:
+        ray_address = settings.ray_address
+    index_cache = None
+    if executor == RAY:
+        index_cache = Path(work_dir).resolve() / SHARED_INDEX_DIR
+        share_index(settings.dataroot, settings.version, index_cache,
+                    allow_symlinks_outside=settings.allow_symlinks_outside)
     return run_pipeline(
         STAGES,
         list(scenes if scenes is not None else settings.scenes),
         work_dir,
         settings.params(),
-        resources=pipeline_resources(settings),
+        resources=pipeline_resources(settings, index_cache),
         jobs=jobs if jobs is not None else settings.jobs,
         threads=threads if threads is not None else settings.threads,
         from_stage=from_stage,
@@ -180,6 +197,7 @@ def execute(
         ray_address=ray_address,
         retries=retries,
         shared_paths=(Path(settings.dataroot),),
+        verbose=verbose,
     )
 
 

@@ -11,27 +11,32 @@ from lptpipe.errors import DatasetError
 # The tables every stage that reads the dataset depends on: a changed pose or file name must rerun it.
 TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor")
 
-_READERS: dict[tuple[str, str, bool], NuScenesReader] = {}
+_READERS: dict[tuple[str, str, bool, str | None], NuScenesReader] = {}
 
 
 @dataclass(frozen=True)
 class PipelineResources:
     """Handed to every stage by the runner; small and picklable, so worker processes can receive it.
 
-    Each process opens its own reader on first use (the table index is cached on disk, so that is fast).
+    Each process opens its own reader on first use (the table index is cached on disk, so that is fast, and a
+    reader reads only the index entries of the scenes it is asked for).
     """
 
     dataroot: str
     version: str
     checkpoint: str | None = None  # the model backend's checkpoint (infer.backend = "model")
     allow_symlinks_outside: bool = False  # the run's --allow-symlinks-outside (NuScenesReader's option)
+    # Where the readers find the index cache (NuScenesReader's cache_root): on a cluster a folder of the work dir, so
+    # that no node builds the index again (minutes and gigabytes on trainval); None: the user's cache folder.
+    index_cache: str | None = None
 
     @property
     def reader(self) -> NuScenesReader:
-        key = (str(Path(self.dataroot).resolve()), self.version, self.allow_symlinks_outside)
+        key = (str(Path(self.dataroot).resolve()), self.version, self.allow_symlinks_outside, self.index_cache)
         reader = _READERS.get(key)
         if reader is None:
-            reader = NuScenesReader(self.dataroot, self.version, allow_symlinks_outside=self.allow_symlinks_outside)
+            reader = NuScenesReader(self.dataroot, self.version, allow_symlinks_outside=self.allow_symlinks_outside,
+                                    cache_root=self.index_cache)
             _READERS[key] = reader
         return reader
 

@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import shutil
@@ -27,6 +28,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+# Ray reads it once, at import: with it, the nodes a test starts (ray.cluster_utils) name each other by the loopback
+# address, not the machine's, so that the tests' Ray traffic stays on this machine.
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
 from lptpipe.data.nuscenes import NuScenesReader
 
@@ -154,3 +159,29 @@ def truth_frames(mini_scene) -> list:
         truth = taxonomy.general_label_to_challenge_label(scan.load_panoptic())
         frames.append(load_frame(scan, truth, with_gt=True))
     return frames
+
+
+def stage_file_digests(work: Path) -> dict[str, str]:
+    """sha256 of every stage output of a work dir, by path under it: what two runs that must agree compare."""
+    return {str(p.relative_to(work)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(work.rglob("*.parquet"))}
+
+
+def submission_digests(work: Path, split: str, out: Path) -> dict[str, str]:
+    """`lptpipe submit` of a finished work dir into `out`, and the sha256 of each file it wrote."""
+    code, output = cli("submit", "--work", work, "--split", split, "--out", out)
+    assert code == 0, output
+    return {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="session")
+def mini_val_pool_run(mini_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, str],
+                                                                                           dict[str, str]]:
+    """mini_val with the oracle through the local pool (--jobs 2), the reference of the other executors: the
+    digests of its stage files and of its submission."""
+    work = tmp_path_factory.mktemp("pool") / "work"
+    code, output = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--split", "mini_val", "--work", work,
+                       "--backend", "oracle", "--jobs", 2, "--quiet")
+    assert code == 0, output
+    return stage_file_digests(work), submission_digests(work, "mini_val", work.parent / "submission")

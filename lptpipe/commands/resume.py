@@ -7,8 +7,8 @@ from typing import Annotated
 
 import typer
 
-from lptpipe.pipeline.executors import EXECUTOR_HELP, LOCAL, RAY_ADDRESS_HELP, RETRIES_HELP
-from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
+from lptpipe.pipeline.executors import RESUME_EXECUTOR_HELP, RESUME_RAY_ADDRESS_HELP, RETRIES_HELP, Executor
+from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, VERBOSE_HELP, show_bars
 
 
 def resume(
@@ -21,10 +21,11 @@ def resume(
         typer.Option("--threads", min=1, help="torch, numba and BLAS threads per worker (default: as the run was "
                      "started; for a run without --threads, the CPUs this process may use divided by --jobs)."),
     ] = None,
-    executor: Annotated[str, typer.Option("--executor", help=EXECUTOR_HELP)] = LOCAL,
-    ray_address: Annotated[str | None, typer.Option("--ray-address", help=RAY_ADDRESS_HELP)] = None,
+    executor: Annotated[Executor | None, typer.Option("--executor", help=RESUME_EXECUTOR_HELP)] = None,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", help=RESUME_RAY_ADDRESS_HELP)] = None,
     retries: Annotated[int, typer.Option("--retries", min=0, help=RETRIES_HELP)] = 1,
     quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help=VERBOSE_HELP)] = False,
     progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
     from_stage: Annotated[
         str | None,
@@ -46,8 +47,8 @@ def resume(
     settings = load_settings(work)
     check_checkpoint_fits(settings.checkpoint, settings.params())
     result = execute(work, settings, jobs=jobs, threads=threads, from_stage=from_stage,
-                     show_progress=show_bars(progress, quiet), executor=executor, ray_address=ray_address,
-                     retries=retries)
+                     show_progress=show_bars(progress, quiet), executor=None if executor is None else str(executor),
+                     ray_address=ray_address, retries=retries, verbose=verbose and not quiet)
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)

@@ -10,9 +10,9 @@ import typer
 from lptpipe.data.tables import ALLOW_SYMLINKS_HELP
 from lptpipe.errors import ConfigError
 from lptpipe.paths import check_not_precious
-from lptpipe.pipeline.executors import EXECUTOR_HELP, LOCAL, RAY_ADDRESS_HELP, RETRIES_HELP
+from lptpipe.pipeline.executors import EXECUTOR_HELP, RAY_ADDRESS_HELP, RETRIES_HELP, Executor
 from lptpipe.pipeline.params import METHOD_DEFAULTS_HELP
-from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
+from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, VERBOSE_HELP, show_bars
 from lptpipe.pipeline.threads import THREADS_HELP
 
 if TYPE_CHECKING:
@@ -47,7 +47,7 @@ def run(
     ] = None,
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Scenes processed in parallel (worker processes).")] = 1,
     threads: Annotated[int | None, typer.Option("--threads", min=1, help=THREADS_HELP)] = None,
-    executor: Annotated[str, typer.Option("--executor", help=EXECUTOR_HELP)] = LOCAL,
+    executor: Annotated[Executor, typer.Option("--executor", help=EXECUTOR_HELP)] = Executor.local,
     ray_address: Annotated[str | None, typer.Option("--ray-address", help=RAY_ADDRESS_HELP)] = None,
     retries: Annotated[int, typer.Option("--retries", min=0, help=RETRIES_HELP)] = 1,
     set_: Annotated[
@@ -62,6 +62,7 @@ def run(
         str | None, typer.Option("--only", help="Rerun only this stage (its inputs must be done and current).")
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help=VERBOSE_HELP)] = False,
     progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
     allow_symlinks_outside: Annotated[
         bool,
@@ -108,6 +109,8 @@ def run(
         checkpoint=str(Path(checkpoint).resolve()) if checkpoint else None,
         jobs=jobs,
         threads=threads,
+        executor=str(executor),
+        ray_address=ray_address,
         allow_symlinks_outside=allow_symlinks_outside,
     )
     settings = with_recommended(settings, STAGES, method_defaults)
@@ -129,8 +132,8 @@ def run(
     if line and not quiet:
         typer.echo(line, err=True)
     result = execute(work, settings, jobs=jobs, threads=threads, from_stage=from_stage, only_stage=only_stage,
-                     scenes=scenes, show_progress=show_bars(progress, quiet), digests=digests, executor=executor,
-                     ray_address=ray_address, retries=retries)
+                     scenes=scenes, show_progress=show_bars(progress, quiet), digests=digests, retries=retries,
+                     verbose=verbose and not quiet)
     typer.echo(result.summary(), err=True)
     if not result.ok:
         raise typer.Exit(1)

@@ -14,6 +14,7 @@ from typing import Any, TextIO
 from tqdm import tqdm
 
 QUIET_HELP = "No progress bars and no per-item lines; errors and the summary are still printed."
+VERBOSE_HELP = "A line per scene on stderr as it finishes: what its stages did, their time, and the Ray node it ran on."
 PROGRESS_HELP = "Progress bars on stderr; default: only when stderr is a terminal."
 
 

@@ -42,6 +42,18 @@ class SceneResult:
     def statuses(self) -> dict[str, str]:
         return {o.stage: o.status for o in self.stages}
 
+    def line(self) -> str:
+        """One line as the scene finishes (run --verbose): what its stages did, the time they took, where."""
+        counts = Counter(o.status for o in self.stages)
+        told = ", ".join(f"{counts[status]} {status}" for status in OUTCOMES if counts[status])
+        seconds = sum(o.duration_s or 0.0 for o in self.stages)
+        text = f"{self.scene}: {told or 'no stage'} in {seconds:.1f} s"
+        if self.node is not None:
+            text += f" on {self.node}"
+        if self.error is not None:
+            text += f"; {self.error}"
+        return text
+
 
 @dataclass(frozen=True)
 class Failure:

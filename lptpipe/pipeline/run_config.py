@@ -21,6 +21,7 @@ from lptpipe.errors import ConfigError
 from lptpipe.overrides import apply_overrides
 from lptpipe.paths import check_folder_target
 from lptpipe.pipeline.errors import WorkFileError
+from lptpipe.pipeline.executors import EXECUTORS, LOCAL
 from lptpipe.pipeline.params import StageParams, load_stage_defaults
 from lptpipe.pipeline.plan import check_stage_params
 from lptpipe.pipeline.stage import Stage
@@ -87,6 +88,10 @@ class RunSettings:
     checkpoint: str | None = None
     jobs: int = 1
     threads: int | None = None  # per worker; None: the CPUs divided by the workers (lptpipe.pipeline.threads)
+    # Where the scenes ran (lptpipe.pipeline.executors) and the Ray cluster's address (None: a Ray started there):
+    # resume runs them the same way unless told otherwise. A run.json from before they were recorded reads as local.
+    executor: str = LOCAL
+    ray_address: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     allow_symlinks_outside: bool = False  # `lptpipe run --allow-symlinks-outside`: NuScenesReader's option
     # The checkpoint's recommended settings the run applies before its overrides (with_recommended), and where the
@@ -107,6 +112,8 @@ class RunSettings:
             "checkpoint": self.checkpoint,
             "jobs": self.jobs,
             "threads": self.threads,
+            "executor": self.executor,
+            "ray_address": self.ray_address,
             "allow_symlinks_outside": self.allow_symlinks_outside,
             "recommended": list(self.recommended),
             "settings_source": self.settings_source,
@@ -123,6 +130,8 @@ class RunSettings:
                 checkpoint=data.get("checkpoint"),
                 jobs=int(data.get("jobs", 1)),
                 threads=data.get("threads"),  # absent before lptpipe recorded it: automatic
+                executor=data.get("executor", LOCAL),
+                ray_address=data.get("ray_address"),
                 allow_symlinks_outside=data.get("allow_symlinks_outside", False),
                 recommended=tuple(data.get("recommended", ())),
                 settings_source=data.get("settings_source", "none"),
@@ -141,6 +150,12 @@ class RunSettings:
         ):
             raise WorkFileError(path, f"run settings: 'threads' must be a positive integer or null, got "
                                       f"{settings.threads!r}")
+        if settings.executor not in EXECUTORS:
+            raise WorkFileError(path, f"run settings: 'executor' must be one of {', '.join(EXECUTORS)}, got "
+                                      f"{settings.executor!r}")
+        if settings.ray_address is not None and not isinstance(settings.ray_address, str):
+            raise WorkFileError(path, f"run settings: 'ray_address' must be a string or null, got "
+                                      f"{settings.ray_address!r}")
         if not isinstance(settings.allow_symlinks_outside, bool):
             raise WorkFileError(path, f"run settings: 'allow_symlinks_outside' must be true or false, got "
                                       f"{settings.allow_symlinks_outside!r}")

@@ -48,6 +48,7 @@ def run_pipeline(
     ray_address: str | None = None,
     retries: int = 1,
     shared_paths: Sequence[Path] = (),
+    verbose: bool = False,
 ) -> RunResult:
     """Run `stages` (in order) for every scene; outputs go to <work_dir>/<scene>/<stage>.parquet.
 
@@ -59,6 +60,7 @@ def run_pipeline(
       may use divided by the workers, so that they do not oversubscribe them. The result records the choice.
     from_stage: rerun that stage and everything downstream of it even if up to date.
     only_stage: run only that stage (rerun), if its upstream outputs are done and current.
+    verbose: a line per scene on stderr as it finishes (SceneResult.line: its stages, time and node), above the bar.
     digests: the raw-input digest memo; pass one to share it between calls (e.g. run then status).
     executor: "local" (this process, or a pool of `jobs` worker processes) or "ray" (`jobs` Ray actors, on the cluster
       at ray_address or on a Ray started here; lptpipe.pipeline.ray_executor); with Ray, a worker that dies mid-scene
@@ -87,7 +89,9 @@ def run_pipeline(
     on_ray = executor == RAY
     workers = min(jobs, len(scenes)) if (jobs > 1 or on_ray) and len(scenes) > 1 else 1
     cpus = available_cpus()
-    threads = threads_per_worker(workers, threads, cpus)
+    # On a Ray cluster the threads follow its nodes' CPUs, which the cluster tells once joined (ray_executor).
+    if not (on_ray and ray_address is not None and threads is None):
+        threads = threads_per_worker(workers, threads, cpus)
     if workers > 1 or on_ray:
         check_picklable(graph, resources)
     work_dir = Path(work_dir)
@@ -106,6 +110,8 @@ def run_pipeline(
     def collect(result: SceneResult) -> None:
         nonlocal failed
         results[result.scene] = result
+        if verbose:
+            bar.write(result.line(), file=sys.stderr)
         bar.update(1)
         if not result.ok:
             failed += 1
@@ -116,8 +122,9 @@ def run_pipeline(
             from lptpipe.pipeline.ray_executor import run_on_ray
 
             gpus = 1.0 if str(params.get("infer", {}).get("device", "cpu")).startswith("cuda") else 0.0
-            run_on_ray(workers, graph, work_dir, selection, resources, plans(), collect, threads=threads,
-                       address=ray_address, retries=retries, shared_paths=shared_paths, num_gpus=gpus)
+            workers, threads, cpus = run_on_ray(workers, graph, work_dir, selection, resources, plans(), collect,
+                                       threads=threads, address=ray_address, retries=retries,
+                                       shared_paths=shared_paths, num_gpus=gpus)
         elif workers == 1:
             progress = tqdm_progress if show_progress else quiet_progress
             with threads_applied(threads):

@@ -1,10 +1,11 @@
 """`lptpipe run --executor ray`: the same scenes on Ray actors give the same bytes as the local pool.
 
-One small local Ray instance serves the module (2 CPUs, a small object store, no dashboard)."""
+The module's Ray is a cluster of two nodes of one CPU each on this machine (ray.cluster_utils), so that scenes run
+on two nodes; the tests of a Ray that lptpipe starts itself are in test_pipeline_ray_local.py."""
 
 from __future__ import annotations
 
-import hashlib
+import json
 import os
 import signal
 import threading
@@ -12,27 +13,29 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import cli
+from conftest import cli, stage_file_digests, submission_digests
 
 from lptpipe.errors import ConfigError
 
 ray = pytest.importorskip("ray")
+cluster_utils = pytest.importorskip("ray.cluster_utils")
 
 SPLIT = "mini_val"
+NODE = {"num_cpus": 1, "object_store_memory": 80 * 1024 * 1024, "node_ip_address": "127.0.0.1"}
 
 
 @pytest.fixture(scope="module")
-def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=80 * 1024 * 1024, log_to_driver=False,
-             configure_logging=False, _node_ip_address="127.0.0.1")
-    yield
+def two_nodes():
+    """Two Ray nodes of one CPU each, the test process connected as the driver."""
+    assert not ray._private.ray_constants.ENABLE_RAY_CLUSTER  # tests/conftest.py: the loopback address only
+    cluster = cluster_utils.Cluster(initialize_head=True, head_node_args={**NODE, "include_dashboard": False})
+    cluster.add_node(**NODE)
+    cluster.wait_for_nodes()
+    # Not Cluster(connect=True): its driver would look for a raylet on the machine's address, not the loopback's.
+    ray.init(address=cluster.address, _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False)
+    yield cluster
     ray.shutdown()
-
-
-def _stage_files(work: Path) -> dict[str, str]:
-    """sha256 of every stage output and of the submission files, by path under the work dir."""
-    return {str(p.relative_to(work)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(work.rglob("*.parquet"))}
+    cluster.shutdown()
 
 
 def _run(work: Path, data: Path, *extra: object) -> None:
@@ -41,39 +44,72 @@ def _run(work: Path, data: Path, *extra: object) -> None:
     assert code == 0, output
 
 
-def _submission(work: Path, out: Path) -> dict[str, str]:
-    code, output = cli("submit", "--work", work, "--split", SPLIT, "--out", out)
+def _placements(work: Path) -> dict[str, set[tuple[str | None, str | None]]]:
+    """scene -> the (executor, Ray node) its manifest records for its stages."""
+    out = {}
+    for manifest in sorted(work.glob("*/manifest.json")):
+        stages = json.loads(manifest.read_text())["stages"].values()
+        out[manifest.parent.name] = {(record["executor"], record["node"]) for record in stages}
+    return out
+
+
+def test_ray_and_the_local_pool_write_the_same_bytes(two_nodes, mini_val_pool_run, mini_root: Path,
+                                                      tmp_path: Path) -> None:
+    work = tmp_path / "ray"
+    _run(work, mini_root, "--executor", "ray")
+    pool, submission = mini_val_pool_run
+    assert len(pool) >= 12 and stage_file_digests(work) == pool
+    assert submission_digests(work, SPLIT, tmp_path / "sub-ray") == submission
+    assert not list(work.glob(".lptpipe-ray-check-*"))  # the storage marker is gone
+    assert len(list(work.glob(".lptpipe-index/index-*/index.json"))) == 1  # the workers' index, where all see it
+    # One scene on each node, and each manifest says where its stages ran.
+    placements = _placements(work)
+    nodes = {node for scene in placements.values() for executor, node in scene}
+    assert all(len(scene) == 1 and {e for e, _ in scene} == {"ray"} for scene in placements.values()), placements
+    assert nodes == {n["NodeID"] for n in ray.nodes() if n["Alive"]}, placements
+    config = json.loads((work / "run.json").read_text())["config"]
+    assert config["executor"] == "ray" and config["ray_address"] is None
+
+    # resume runs where the run ran unless told otherwise, and --verbose names the node of each scene.
+    (work / "scene-0103" / "stitch.parquet").unlink()
+    code, output = cli("resume", "--work", work, "--no-progress", "--verbose")
     assert code == 0, output
-    return {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(out.rglob("*")) if p.is_file()}
+    line = next(line for line in output.splitlines() if line.startswith("scene-0103: "))
+    assert "1 ran, 5 skipped" in line and " on " in line and "node " in line, output
+    assert next(line for line in output.splitlines() if line.startswith("scene-0916: ")).startswith(
+        "scene-0916: 6 skipped in 0.0 s on "), output
+    assert stage_file_digests(work) == pool
 
 
-@pytest.fixture(scope="module")
-def pool_run(mini_root: Path, tmp_path_factory) -> tuple[dict[str, str], dict[str, str]]:
-    """The split through the local pool (--jobs 2): its stage files' and its submission's digests."""
-    work = tmp_path_factory.mktemp("pool") / "work"
-    _run(work, mini_root)
-    return _stage_files(work), _submission(work, work.parent / "submission")
+def test_workers_reserve_their_threads_and_no_more_start_than_the_cluster_holds() -> None:
+    from lptpipe.pipeline.ray_executor import cluster_threads, worker_capacity
+
+    assert cluster_threads(4, [16.0, 16.0]) == 8 and cluster_threads(3, [16.0, 16.0]) == 8
+    assert cluster_threads(2, [16.0, 4.0]) == 8  # two workers on the larger node, not one of 10 threads
+    assert cluster_threads(1, [8.0, 8.0]) == 8  # one worker's threads are on one node
+    assert cluster_threads(64, [8.0]) == 1 and cluster_threads(2, []) == 1
+    assert worker_capacity(2, 0.0, [{"CPU": 8.0}, {"CPU": 3.0}]) == 5
+    assert worker_capacity(1, 1.0, [{"CPU": 16.0, "GPU": 2.0}, {"CPU": 16.0}]) == 2  # infer.device = cuda
 
 
-def test_ray_and_the_local_pool_write_the_same_bytes(local_ray, pool_run, mini_root: Path, tmp_path: Path) -> None:
-    _run(tmp_path / "ray", mini_root, "--executor", "ray")
-    pool, submission = pool_run
-    assert len(pool) >= 12 and _stage_files(tmp_path / "ray") == pool
-    assert _submission(tmp_path / "ray", tmp_path / "sub-ray") == submission
-    assert not list((tmp_path / "ray").glob(".lptpipe-ray-check-*"))  # the storage marker is gone
+def test_an_unknown_executor_is_refused_before_anything_is_recorded(mini_root: Path, tmp_path: Path) -> None:
+    code, output = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--split", SPLIT, "--work",
+                       tmp_path / "work", "--backend", "oracle", "--executor", "dask")
+    words = " ".join(output.replace("│", " ").split())  # the error box wraps its lines
+    assert code == 2 and "Invalid value for '--executor'" in words and "'dask' is not one of 'local', 'ray'" in words
+    assert not (tmp_path / "work").exists()
 
 
 @pytest.mark.slow
-def test_the_network_on_ray_writes_the_pools_bytes(local_ray, mini_root: Path, tmp_path: Path) -> None:
+def test_the_network_on_ray_writes_the_pools_bytes(two_nodes, mini_root: Path, tmp_path: Path) -> None:
     # The scores' last bits depend on the threads torch and the BLAS libraries start with: an actor gets the pool
     # worker's thread variables in its environment from its start.
     for executor in ("local", "ray"):
         code, output = cli("run", "--data", mini_root, "--version", "v1.0-mini", "--split", SPLIT, "--work",
                            tmp_path / executor, "--backend", "model", "--jobs", 2, "--quiet", "--executor", executor)
         assert code == 0, output
-    pool = _stage_files(tmp_path / "local")
-    assert len(pool) >= 12 and _stage_files(tmp_path / "ray") == pool
+    pool = stage_file_digests(tmp_path / "local")
+    assert len(pool) >= 12 and stage_file_digests(tmp_path / "ray") == pool
 
 
 def _kill_a_running_scene(killed: list[int]) -> threading.Thread:
@@ -101,19 +137,19 @@ def _kill_a_running_scene(killed: list[int]) -> threading.Thread:
 
 
 @pytest.mark.slow
-def test_a_killed_worker_is_retried_and_the_bytes_are_the_same(local_ray, pool_run, mini_root: Path,
+def test_a_killed_worker_is_retried_and_the_bytes_are_the_same(two_nodes, mini_val_pool_run, mini_root: Path,
                                                                tmp_path: Path) -> None:
     killed: list[int] = []
     hunter = _kill_a_running_scene(killed)
     _run(tmp_path / "ray", mini_root, "--executor", "ray", "--retries", 1)
     hunter.join()
     assert killed  # a worker did die mid-scene
-    assert _submission(tmp_path / "ray", tmp_path / "sub") == pool_run[1]
-    assert _stage_files(tmp_path / "ray") == pool_run[0]
+    assert submission_digests(tmp_path / "ray", SPLIT, tmp_path / "sub") == mini_val_pool_run[1]
+    assert stage_file_digests(tmp_path / "ray") == mini_val_pool_run[0]
 
 
 @pytest.mark.slow
-def test_without_retries_the_scene_fails_and_a_resume_completes_it(local_ray, pool_run, mini_root: Path,
+def test_without_retries_the_scene_fails_and_a_resume_completes_it(two_nodes, mini_val_pool_run, mini_root: Path,
                                                                   tmp_path: Path) -> None:
     work = tmp_path / "ray"
     killed: list[int] = []
@@ -123,13 +159,14 @@ def test_without_retries_the_scene_fails_and_a_resume_completes_it(local_ray, po
     hunter.join()
     assert killed and code == 1, output
     assert "the Ray worker running scene" in output and "died" in output and "1 scene(s) with failures" in output
-    code, output = cli("resume", "--work", work, "--quiet")  # the local pool finishes what Ray left
+    code, output = cli("resume", "--work", work, "--quiet", "--executor", "local")  # the pool finishes Ray's run
     assert code == 0, output
-    assert _submission(work, tmp_path / "sub") == pool_run[1]
-    assert _stage_files(work) == pool_run[0]
+    assert submission_digests(work, SPLIT, tmp_path / "sub") == mini_val_pool_run[1]
+    assert stage_file_digests(work) == mini_val_pool_run[0]
+    assert {e for scene in _placements(work).values() for e, _ in scene} == {"ray", "local"}
 
 
-def test_a_broken_scan_fails_its_scene_with_the_pools_message(local_ray, broken_copy, tmp_path: Path) -> None:
+def test_a_broken_scan_fails_its_scene_with_the_pools_message(two_nodes, broken_copy, tmp_path: Path) -> None:
     from lptpipe.data.nuscenes import NuScenesReader
 
     data = broken_copy()
@@ -162,7 +199,7 @@ def test_ray_without_the_extra_says_how_to_install_it(monkeypatch, mini_root: Pa
     assert code == 2 and "--executor ray needs Ray, which is not installed: pip install -e '.[ray]'" in output
 
 
-def test_a_node_that_does_not_see_the_dataset_stops_the_run_before_any_scene(local_ray, tmp_path: Path) -> None:
+def test_a_node_that_does_not_see_the_dataset_stops_the_run_before_any_scene(two_nodes, tmp_path: Path) -> None:
     from lptpipe.pipeline.graph import StageGraph
     from lptpipe.pipeline.ray_executor import run_on_ray
     from lptpipe_stages import STAGES
@@ -172,7 +209,8 @@ def test_a_node_that_does_not_see_the_dataset_stops_the_run_before_any_scene(loc
     work.mkdir()
     results = []
     missing = tmp_path / "elsewhere" / "nuscenes"  # what a node without the shared file system would see
-    with pytest.raises(ConfigError, match=rf"every Ray node sees: node \S+ \(pid \d+\) does not see {missing}"):
+    where = r"node \S+ \(node [0-9a-f]{12}, pid \d+\)"
+    with pytest.raises(ConfigError, match=rf"every Ray node sees: {where} does not see {missing}"):
         run_on_ray(2, graph, work, graph.select(None, None), None, iter(()), results.append, threads=1,
                    shared_paths=[missing])
     assert results == [] and sorted(p.name for p in work.iterdir()) == []  # no scene started, the marker removed
