@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from lptpipe.errors import ConfigError
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 from lptpipe.training.distributed import DEFAULT_TIMEOUT_S
+
+if TYPE_CHECKING:
+    from lptpipe.training.resolve import TrainOptions
 
 
 def train(
@@ -235,29 +238,7 @@ def train(
         run_recipe(load_recipe(recipe_path(recipe)), common, echo)
         return
 
-    overrides = [*(set_ or ()), *amp_overrides(amp, device)]
-    options = TrainOptions(
-        out=out,
-        data=data,
-        version=version,
-        split=split,
-        config=config,
-        iters=iters,
-        batch_size=batch_size,
-        lr=lr,
-        device=device,
-        resume=resume,
-        seed=seed,
-        workers=workers,
-        threads=threads,
-        checkpoint_every=checkpoint_every,
-        accumulate=accumulate,
-        dist_timeout=dist_timeout,
-        init_imagenet=init_imagenet,
-        init_from=init_from,
-        overrides=tuple(overrides),
-        progress=show_bars(progress, quiet),
-    )
+    options = single_run_options(dict(locals()), show_bars(progress, quiet))
     train_in_folder(options, echo)
 
 
@@ -322,18 +303,24 @@ def launch_ranks(nproc: int, threads: int | None, timeout_s: float, device: str,
         launch_local(nproc, args, timeout_s=timeout_s)
 
 
-def _check_before_launch(given: dict, nproc: int) -> None:
-    """Resolve the run as rank 0 of `nproc` would (read-only): a bad option or a batch that does not split stops
-    the command before the ranks start."""
-    from lptpipe.training.distributed import World
-    from lptpipe.training.resolve import TrainOptions, resolve
+def single_run_options(given: dict, progress: bool) -> TrainOptions:
+    """The TrainOptions of one run from train()'s arguments as given (its locals)."""
+    from lptpipe.training.resolve import TrainOptions
 
-    options = TrainOptions(
+    return TrainOptions(
         out=given["out"], data=given["data"], version=given["version"], split=given["split"], config=given["config"],
         iters=given["iters"], batch_size=given["batch_size"], lr=given["lr"], device=given["device"],
         resume=given["resume"], seed=given["seed"], workers=given["workers"], threads=given["threads"],
         checkpoint_every=given["checkpoint_every"], accumulate=given["accumulate"],
-        init_imagenet=given["init_imagenet"], init_from=given["init_from"],
-        overrides=(*(given["set_"] or ()), *amp_overrides(given["amp"], given["device"])), progress=False,
+        dist_timeout=given["dist_timeout"], init_imagenet=given["init_imagenet"], init_from=given["init_from"],
+        overrides=(*(given["set_"] or ()), *amp_overrides(given["amp"], given["device"])), progress=progress,
     )
-    resolve(options, echo=lambda _message: None, world=World(0, nproc, 0, nproc))
+
+
+def _check_before_launch(given: dict, nproc: int) -> None:
+    """Resolve the run as rank 0 of `nproc` would (read-only): a bad option or a batch that does not split stops
+    the command before the ranks start."""
+    from lptpipe.training.distributed import World
+    from lptpipe.training.resolve import resolve
+
+    resolve(single_run_options(given, progress=False), echo=lambda _message: None, world=World(0, nproc, 0, nproc))
