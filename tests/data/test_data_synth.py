@@ -537,3 +537,16 @@ def test_out_as_dot_or_a_symlink_and_a_failed_overwrite_leave_things_as_they_wer
         make_dataset(real, scenes=1, keyframes=1, seed=3, overwrite=True)
     monkeypatch.setattr(os, "replace", replace)
     assert all_files(real) == before and sorted(p.name for p in tmp_path.iterdir()) == ["link", "real"]
+
+
+def test_trainval_scene_names_are_as_many_as_asked_up_to_the_whole_of_train_and_val():
+    from lptpipe.config_files import official_splits
+    from lptpipe.data.synth.naming import scene_names
+
+    splits = official_splits()
+    for count in (2, 80, 750, 751, 850):
+        names = scene_names("v1.0-trainval", count)
+        assert len(names) == len(set(names)) == count
+        in_val = sum(name in set(splits["val"]) for name in names)
+        assert in_val == min(150, max(1, count // 5))  # a fifth from val (one at least), no more than val holds
+    assert scene_names("v1.0-trainval", 850) == sorted(splits["train"] + splits["val"])

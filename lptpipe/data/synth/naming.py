@@ -64,7 +64,8 @@ def scene_names(version: str, scenes: int | None) -> list[str]:
     if not 1 <= scenes <= len(pool):
         raise ConfigError(f"scenes must be between 1 and {len(pool)} for {version}, got {scenes}")
     if version == "v1.0-trainval":
-        n_val = max(1, scenes // 5) if scenes >= 2 else 0
+        # A fifth from val, but no more than val has: above 750 scenes the rest comes from train.
+        n_val = min(len(splits["val"]), max(1, scenes // 5)) if scenes >= 2 else 0
         chosen = list(splits["train"])[: scenes - n_val] + list(splits["val"])[:n_val]
     else:
         chosen = pool[:scenes]
