@@ -19,7 +19,7 @@ import logging
 import os
 import shutil
 import socket
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -392,17 +392,14 @@ def _scene_file(position: int) -> str:
     return f"scene-{position:05d}.json"
 
 
-def _write_index_cache(folder: Path, meta: dict[str, Any], entries: dict[str, Any]) -> None:
-    """The cache folder, complete or not at all: written beside it and renamed into place; where another process
-    got there first, its folder (of the same tables) stays."""
+def _folder_into_place(folder: Path, fill: Callable[[Path], None]) -> None:
+    """`fill` a folder beside `folder`, then rename it into place: the cache is complete or not there. Where another
+    process got there first, its folder (of the same tables) stays."""
     # The host too: two nodes writing the same shared cache folder may have processes of the same pid.
     tmp = folder.with_name(f"{folder.name}.tmp-{socket.gethostname()}-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
     try:
-        for i, (name, entry) in enumerate(entries.items()):
-            (tmp / _scene_file(i)).write_text(json.dumps({"name": name, **entry}), encoding="utf-8")
-        (tmp / INDEX_META).write_text(json.dumps(meta), encoding="utf-8")
+        fill(tmp)
         try:
             os.rename(tmp, folder)
         except OSError:
@@ -410,6 +407,16 @@ def _write_index_cache(folder: Path, meta: dict[str, Any], entries: dict[str, An
                 raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _write_index_cache(folder: Path, meta: dict[str, Any], entries: dict[str, Any]) -> None:
+    def fill(tmp: Path) -> None:
+        tmp.mkdir(parents=True)
+        for i, (name, entry) in enumerate(entries.items()):
+            (tmp / _scene_file(i)).write_text(json.dumps({"name": name, **entry}), encoding="utf-8")
+        (tmp / INDEX_META).write_text(json.dumps(meta), encoding="utf-8")
+
+    _folder_into_place(folder, fill)
 
 
 class NuScenesReader:
@@ -591,16 +598,7 @@ def share_index(dataroot: str | Path, version: str, cache_root: str | Path, *,
     folder = Path(cache_root) / name
     mine = _cache_root() / name
     if not (folder / INDEX_META).is_file() and (mine / INDEX_META).is_file():
-        tmp = folder.with_name(f"{name}.tmp-{socket.gethostname()}-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        try:
-            shutil.copytree(mine, tmp)
-            os.rename(tmp, folder)
-        except OSError:
-            if not (folder / INDEX_META).is_file():
-                raise
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+        _folder_into_place(folder, lambda tmp: shutil.copytree(mine, tmp))
     NuScenesReader(dataroot, version, allow_symlinks_outside=allow_symlinks_outside, cache_root=cache_root)
     return folder
 

@@ -459,6 +459,23 @@ def test_the_index_cache_holds_a_file_per_scene_and_a_reader_reads_only_its_scen
     assert _index_counts() == (builds + 1, loads + 1)
 
 
+
+def test_share_index_copies_the_users_cache_where_other_machines_read_it(mini_root, tmp_path, monkeypatch):
+    from lptpipe.data.nuscenes import share_index
+
+    monkeypatch.setenv("LPTPIPE_CACHE", str(tmp_path / "mine"))
+    mine = NuScenesReader(mini_root, "v1.0-mini")  # builds the user's cache
+    builds, loads = _index_counts()
+    folder = share_index(mini_root, "v1.0-mini", tmp_path / "work" / ".lptpipe-index")
+    assert _index_counts() == (builds, loads + 1)  # copied, then opened to check it: not built again
+    assert sorted(p.name for p in folder.iterdir()) == sorted(p.name for p in next((tmp_path / "mine").glob(
+        "index-*")).iterdir())
+    worker = NuScenesReader(mini_root, "v1.0-mini", cache_root=folder.parent)
+    assert worker.index_entries() == mine.index_entries()
+    assert share_index(mini_root, "v1.0-mini", folder.parent) == folder  # there already: left as it is
+    assert not list(folder.parent.glob("*.tmp*"))
+
+
 # ------------------------------------------------------------------------------------------------
 # Symbolic links out of the dataset root: refused, saying why and what allows them
 
