@@ -19,6 +19,11 @@ class Version(enum.StrEnum):
     test = "v1.0-test"
 
 
+class Layout(enum.StrEnum):
+    nuscenes = "nuscenes"
+    kitti = "kitti"
+
+
 class Traffic(enum.StrEnum):
     sparse = "sparse"
     normal = "normal"
@@ -34,6 +39,23 @@ def synth(
             "dataset of the same version is replaced only with --overwrite.",
         ),
     ],
+    layout: Annotated[
+        Layout,
+        typer.Option(
+            "--format",
+            help="nuscenes: the nuScenes layout (--version, --scenes, --sweeps); kitti: the SemanticKITTI odometry "
+            "layout (sequences/NN/velodyne, labels, poses.txt, calib.txt, times.txt) seen by a 64-beam sensor, "
+            "every 2 Hz keyframe a scan (--sequences).",
+        ),
+    ] = Layout.nuscenes,
+    sequences: Annotated[
+        str,
+        typer.Option(
+            "--sequences",
+            help="With --format kitti: the sequences to write, comma-separated (00-21; 11-21, the test ones, "
+            "without labels).",
+        ),
+    ] = "00,08",
     version: Annotated[
         Version,
         typer.Option(
@@ -85,13 +107,19 @@ def synth(
 
     A procedural city with traffic, seen by a simulated Velodyne HDL-32E on a driving ego car.
 
-    Writes the 13 nuScenes tables, lidarseg and panoptic labels, maps, keyframe scans and optional sweeps.
+    Writes the 13 nuScenes tables, lidarseg and panoptic labels, maps, keyframe scans and optional sweeps. With
+    --format kitti, the same world in the SemanticKITTI layout instead, seen by an HDL-64E.
     """
     from tqdm import tqdm
 
     from lptpipe.data.synth import make_dataset, naming
 
     started = time.perf_counter()
+    if layout == Layout.kitti:
+        _synth_kitti(out, seed, sequences, keyframes, traffic, overwrite, scenes, sweeps, show_bars(progress, quiet),
+                     quiet)
+        typer.echo(f"wrote the SemanticKITTI layout to {out} in {time.perf_counter() - started:.1f} s")
+        return
     total = len(naming.scene_names(version.value, scenes))
     bar = tqdm(total=total, desc=f"synth {version.value}", unit="scene", file=sys.stderr, dynamic_ncols=True,
                disable=not show_bars(progress, quiet))
@@ -116,3 +144,27 @@ def synth(
             jobs=jobs,
         )
     typer.echo(f"wrote {version.value} to {root} in {time.perf_counter() - started:.1f} s")
+
+
+def _synth_kitti(out: Path, seed: int, sequences: str, keyframes: int, traffic: Traffic, overwrite: bool,
+                 scenes: int | None, sweeps: bool, bars: bool, quiet: bool) -> None:
+    from tqdm import tqdm
+
+    from lptpipe.data.synth.kitti import make_kitti_dataset
+    from lptpipe.errors import ConfigError
+
+    if scenes is not None or sweeps:
+        raise ConfigError("--scenes and --sweeps are for the nuScenes layout; with --format kitti give --sequences")
+    names = [name.strip() for name in sequences.split(",") if name.strip()]
+    bar = tqdm(total=len(names), desc="synth kitti", unit="sequence", file=sys.stderr, dynamic_ncols=True,
+               disable=not bars)
+
+    def report(name: str, stats: dict) -> None:
+        bar.update(1)
+        if not quiet:
+            bar.write(f"sequence {name}: {stats['keyframes']} scans, {stats['instances']} objects, "
+                      f"{stats['points_mean']:.0f} points per scan", file=sys.stdout)
+
+    with bar:
+        make_kitti_dataset(out, seed=seed, sequences=names, keyframes=keyframes, traffic=traffic.value,
+                           overwrite=overwrite, progress=report)

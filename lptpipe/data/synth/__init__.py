@@ -33,6 +33,8 @@ MAX_KEYFRAMES = 400
 
 
 def _our_entries(version: str) -> set[str]:
+    if version == "semantic-kitti":  # lptpipe.data.synth.kitti.KITTI_LAYOUT
+        return {MARKER, "sequences"}
     return {MARKER, "samples", "sweeps", "maps", "lidarseg", "panoptic", version}
 
 

@@ -223,8 +223,31 @@ def classes_present(keyframes: list[_Keyframe]) -> set[int]:
     return found
 
 
-def make_scene(spec: SceneSpec, writer: DatasetWriter) -> dict[str, float]:
-    """Plan, simulate, label and write one scene; returns a few statistics for the caller."""
+@dataclass
+class SimulatedScene:
+    """A scene planned, its keyframes simulated and labelled: what a dataset writer turns into files."""
+
+    plan: Plan
+    scans: list[_Scan]
+    keyframes: list[_Keyframe]
+    ids: np.ndarray  # instance id per actor (0: never labelled)
+    annotated: np.ndarray  # (A, K) bool: actor a annotated in keyframe k
+    calib: tuple[list[float], list[float]]
+    attempts: int
+
+    def stats(self) -> dict[str, float]:
+        n_pts = [kf.scan.returns.points.shape[0] for kf in self.keyframes]
+        return {
+            "keyframes": len(self.keyframes),
+            "actors": len(self.plan.actors),
+            "instances": int((self.ids > 0).sum()),
+            "points_mean": float(np.mean(n_pts)),
+            "attempts": self.attempts,
+        }
+
+
+def simulate_scene(spec: SceneSpec) -> SimulatedScene:
+    """Plan, simulate and label one scene's keyframes, planned again until every challenge class is in them."""
     calib = sensor_calibration(spec)
     for attempt in range(MAX_ATTEMPTS):
         plan = plan_scene(spec, attempt)
@@ -237,19 +260,16 @@ def make_scene(spec: SceneSpec, writer: DatasetWriter) -> dict[str, float]:
         ids, annotated = label_keyframes(plan, keyframes)
         missing = set(CHECK_CLASSES) - classes_present(keyframes)
         if not missing:
-            break
-    else:
-        names = ", ".join(str(c) for c in sorted(missing))
-        raise RuntimeError(f"{spec.name}: challenge classes {names} missing after {MAX_ATTEMPTS} attempts")
-    _write_scene(spec, plan, scans, keyframes, ids, annotated, calib, writer)
-    n_pts = [kf.scan.returns.points.shape[0] for kf in keyframes]
-    return {
-        "keyframes": len(keyframes),
-        "actors": len(plan.actors),
-        "instances": int((ids > 0).sum()),
-        "points_mean": float(np.mean(n_pts)),
-        "attempts": attempt + 1,
-    }
+            return SimulatedScene(plan, scans, keyframes, ids, annotated, calib, attempt + 1)
+    names = ", ".join(str(c) for c in sorted(missing))
+    raise RuntimeError(f"{spec.name}: challenge classes {names} missing after {MAX_ATTEMPTS} attempts")
+
+
+def make_scene(spec: SceneSpec, writer: DatasetWriter) -> dict[str, float]:
+    """Plan, simulate, label and write one scene; returns a few statistics for the caller."""
+    scene = simulate_scene(spec)
+    _write_scene(spec, scene.plan, scene.scans, scene.keyframes, scene.ids, scene.annotated, scene.calib, writer)
+    return scene.stats()
 
 
 def _write_scene(
