@@ -101,3 +101,28 @@ def test_synth_kitti_from_the_command_line_and_what_it_refuses(tmp_path: Path) -
     (tmp_path / "full" / "mine.txt").write_text("a user's file")
     with pytest.raises(DatasetError, match="holds no lptpipe synthetic dataset"):
         make_kitti_dataset(tmp_path / "full", sequences=["08"], keyframes=3)
+
+
+def test_ground_truth_as_a_submission_validates_and_scores_lstq_1(kitti_root: Path, tmp_path: Path) -> None:
+    from lptpipe.evaluation.panoptic4d import Panoptic4D
+    from lptpipe.submission.kitti import prediction_path, validate_kitti_submission, write_kitti_predictions
+
+    label_map = load_label_map()
+    reader = KittiReader(kitti_root)
+    scans = reader.sequence("08").scans
+    truth = []
+    for scan in scans:
+        semantic, instance = scan.load_labels()
+        truth.append((label_map.to_learning(semantic), instance))
+    write_kitti_predictions(tmp_path, reader, "08", ((i, c, k) for i, (c, k) in enumerate(truth)), label_map)
+    assert validate_kitti_submission(tmp_path, reader, ["08"], label_map) == []
+    # Without the size filter the truth scores 1. With the benchmark's (50 points), a tube's frames below 50 points
+    # leave its gt but not its predicted tube, so even the truth loses some association, as on the benchmark.
+    unfiltered, benchmark = Panoptic4D(label_map, min_points=0), Panoptic4D(label_map)
+    for i, (learning, instance) in enumerate(truth):
+        written = np.fromfile(prediction_path(tmp_path, "08", i), dtype="<u4")
+        predicted_class = label_map.to_learning((written & 0xFFFF).astype(np.uint16))
+        for metrics in (unfiltered, benchmark):
+            metrics.add_frame("08", learning, instance, predicted_class, written >> 16)
+    assert unfiltered.compute().lstq == 1.0 and unfiltered.compute().tubes_kept >= 5
+    assert benchmark.compute().s_cls == 1.0 and 0.8 < benchmark.compute().s_assoc < 1.0
