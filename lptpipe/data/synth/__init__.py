@@ -161,14 +161,10 @@ def make_dataset(
     names = naming.scene_names(version, scenes)
     replace = _check_out(out, version, overwrite)
     labelled = version != "v1.0-test"
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
-    except OSError as e:
-        raise DatasetError(out.parent, f"cannot create the dataset folder here ({e.strerror})") from e
     specs = [SceneSpec(name=name, seed=seed, keyframes=keyframes, traffic=traffic, sweeps=sweeps, labelled=labelled)
              for name in names]
-    try:
+
+    def fill(tmp: Path) -> dict[str, Any]:
         writer = DatasetWriter(tmp, version, labelled)
         try:
             for spec, stats in _made_scenes(specs, writer, jobs):
@@ -178,15 +174,23 @@ def make_dataset(
             writer.finish()
         finally:
             writer.close()
-        meta = {
-            "format": MARKER_FORMAT,
-            "version": version,
-            "seed": seed,
-            "scenes": names,
-            "keyframes": keyframes,
-            "traffic": traffic,
-            "sweeps": sweeps,
-        }
+        return {"version": version, "seed": seed, "scenes": names, "keyframes": keyframes, "traffic": traffic,
+                "sweeps": sweeps}
+
+    return build_dataset_folder(given, out, replace, fill)
+
+
+def build_dataset_folder(given: Path, out: Path, replace: bool, fill: Callable[[Path], dict[str, Any]]) -> Path:
+    """Make a dataset in a folder beside `out` (resolved; `given` as the user wrote it, for messages): `fill` writes
+    it and returns the marker's fields; then the marker goes in and the folder is moved into place, replacing an
+    earlier dataset where `replace`. Whatever fails, the temporary folder is removed and `out` is left as it was."""
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
+    except OSError as e:
+        raise DatasetError(out.parent, f"cannot create the dataset folder here ({e.strerror})") from e
+    try:
+        meta = {"format": MARKER_FORMAT, **fill(tmp)}
         (tmp / MARKER).write_text(json.dumps(meta, indent=1) + "\n")
         os.chmod(tmp, 0o755)
         _move_into_place(tmp, out, replace)

@@ -19,21 +19,18 @@ static class (the moving-* ids are not written).
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from lptpipe.data.kitti import SPLITS, load_label_map
-from lptpipe.data.synth import MARKER, MARKER_FORMAT, TRAFFIC, _check_out, _move_into_place
+from lptpipe.data.synth import TRAFFIC, _check_out, build_dataset_folder
 from lptpipe.data.synth import classes as C
 from lptpipe.data.synth.lidar import LidarModel
 from lptpipe.data.synth.scene import SceneSpec, SimulatedScene, simulate_scene
-from lptpipe.errors import ConfigError, DatasetError
+from lptpipe.errors import ConfigError
 from lptpipe.geometry.transforms import invert_transform
 
 KITTI_LAYOUT = "semantic-kitti"  # the marker's "version" of a dataset in this layout
@@ -155,27 +152,15 @@ def make_kitti_dataset(
     if keyframes < 3:
         raise ConfigError(f"keyframes must be at least 3 (a triplet), got {keyframes}")
     replace = _check_out(out, KITTI_LAYOUT, overwrite)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
-    except OSError as e:
-        raise DatasetError(out.parent, f"cannot create the dataset folder here ({e.strerror})") from e
-    try:
+
+    def fill(tmp: Path) -> dict[str, Any]:
         for name in sorted(sequences):
             spec = sequence_spec(name, seed, keyframes, traffic)
             scene = simulate_scene(spec)
             write_sequence(tmp / "sequences" / name, scene, spec.labelled)
             if progress is not None:
                 progress(name, scene.stats())
-        meta = {"format": MARKER_FORMAT, "version": KITTI_LAYOUT, "seed": seed, "sequences": sorted(sequences),
-                "keyframes": keyframes, "traffic": traffic}
-        (tmp / MARKER).write_text(json.dumps(meta, indent=1) + "\n")
-        os.chmod(tmp, 0o755)
-        _move_into_place(tmp, out, replace)
-    except OSError as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise DatasetError(given, f"writing the dataset failed ({e})") from e
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return given
+        return {"version": KITTI_LAYOUT, "seed": seed, "sequences": sorted(sequences), "keyframes": keyframes,
+                "traffic": traffic}
+
+    return build_dataset_folder(given, out, replace, fill)
