@@ -28,7 +28,7 @@ from typing import Any, Literal
 import numpy as np
 
 from lptpipe.config_files import config_dir, load_toml
-from lptpipe.data.tables import ALLOW_SYMLINKS_OPTION
+from lptpipe.data.tables import ALLOW_SYMLINKS_OPTION, outside_link
 from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.geometry.transforms import invert_transform
 
@@ -491,19 +491,10 @@ def lidar_poses(camera_poses: np.ndarray, lidar_to_camera: np.ndarray) -> np.nda
 
 def _link_out(root: Path, path: Path) -> str:
     """The first symbolic link on the way from root to path that leads out of the root, for the message."""
-    inside = root.resolve()
     try:
-        parts = path.relative_to(root).parts
+        return outside_link(root, path.relative_to(root))
     except ValueError:
         return "a symbolic link"
-    for i in range(1, len(parts) + 1):
-        p = root.joinpath(*parts[:i])
-        try:
-            if p.is_symlink() and not p.resolve().is_relative_to(inside):
-                return f"the symbolic link {p} -> {os.readlink(p)}"
-        except (OSError, RuntimeError):
-            break
-    return "a symbolic link"
 
 
 def _check_inside(root: Path, real_root: Path | None, path: Path) -> None:

@@ -28,7 +28,7 @@ import numpy as np
 
 from lptpipe.config_files import official_splits
 from lptpipe.data.npz import MissingKeyError, read_npz_array
-from lptpipe.data.tables import ALLOW_SYMLINKS_OPTION, Table, check_chains
+from lptpipe.data.tables import ALLOW_SYMLINKS_OPTION, Table, check_chains, outside_link
 from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.geometry.transforms import make_transform
 
@@ -188,19 +188,6 @@ def read_lidarseg(path: Path, num_points: int) -> np.ndarray:
 # Tables
 
 
-def _outside_link(root: Path, rel: Path) -> str:
-    """The first symbolic link on root/rel that leads out of the root, as 'the symbolic link <link> -> <target>'."""
-    inside = root.resolve()
-    for i in range(1, len(rel.parts) + 1):
-        p = root.joinpath(*rel.parts[:i])
-        try:
-            if p.is_symlink() and not p.resolve().is_relative_to(inside):
-                return f"the symbolic link {p} -> {os.readlink(p)}"
-        except (OSError, RuntimeError):
-            break
-    return "a symbolic link"
-
-
 def _safe_join(root: Path, relative: str, table: Table, rec: dict[str, Any], real_root: Path | None) -> Path:
     """root/relative, refusing an absolute path or '..', and a path that a symbolic link takes out of the dataset
     root (real_root: root.resolve(); None allows that): a table must not make lptpipe read arbitrary files."""
@@ -221,7 +208,7 @@ def _safe_join(root: Path, relative: str, table: Table, rec: dict[str, Any], rea
         raise table.error(
             rec,
             f"file name {relative!r} resolves outside the dataset root, to {resolved}, through "
-            f"{_outside_link(root, rel)}; refused: paths must stay inside the root so that a table cannot make "
+            f"{outside_link(root, rel)}; refused: paths must stay inside the root so that a table cannot make "
             f"lptpipe read arbitrary files. "
             f"If the link is yours (part of the dataset kept on another disk), pass {ALLOW_SYMLINKS_OPTION}",
         )

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -256,3 +257,17 @@ def check_chains(table: Table, members: Mapping[str, dict[str, Any]], what: str)
         rec = next(r for t, r in members.items() if t not in on_line)
         raise table.error(rec, "its prev/next chain loops: following 'next' from it comes back to it, and no "
                                "record of the chain has prev \"\"")
+
+
+def outside_link(root: Path, rel: Path) -> str:
+    """The first symbolic link on root/rel that leads out of the root, as 'the symbolic link <link> -> <target>':
+    what the nuScenes and the SemanticKITTI readers name when they refuse a path."""
+    inside = root.resolve()
+    for i in range(1, len(rel.parts) + 1):
+        p = root.joinpath(*rel.parts[:i])
+        try:
+            if p.is_symlink() and not p.resolve().is_relative_to(inside):
+                return f"the symbolic link {p} -> {os.readlink(p)}"
+        except (OSError, RuntimeError):
+            break
+    return "a symbolic link"
