@@ -45,7 +45,7 @@ def synth(
             "--format",
             help="nuscenes: the nuScenes layout (--version, --scenes, --sweeps); kitti: the SemanticKITTI odometry "
             "layout (sequences/NN/velodyne, labels, poses.txt, calib.txt, times.txt) seen by a 64-beam sensor, "
-            "every 2 Hz keyframe a scan (--sequences).",
+            "scans at 10 Hz, every one labelled (--sequences).",
         ),
     ] = Layout.nuscenes,
     sequences: Annotated[
@@ -78,7 +78,8 @@ def synth(
         typer.Option(
             min=1,
             max=400,
-            help="2 Hz keyframes per scene (real scenes have about 40).",
+            help="2 Hz keyframes per scene (real scenes have about 40); with --format kitti, 10 Hz scans per "
+            "sequence.",
         ),
     ] = 40,
     traffic: Annotated[Traffic, typer.Option(help="How many vehicles, cyclists and pedestrians.")] = Traffic.normal,

@@ -44,7 +44,7 @@ def test_the_reader_reads_what_the_world_simulated(kitti_root: Path, simulated_0
     assert reader.sequence_names == ("08", "11")
     sequence = reader.sequence("08")
     assert len(sequence.scans) == KEYFRAMES
-    assert [scan.timestamp for scan in sequence.scans] == [0.0, 0.5, 1.0, 1.5]  # the world's 2 Hz keyframes
+    assert [scan.timestamp for scan in sequence.scans] == [0.0, 0.1, 0.2, 0.3]  # 10 Hz, as KITTI records
     world = lidar_trajectory([kf.scan.sensor_to_global for kf in simulated_08.keyframes])
     for scan, pose, kf in zip(sequence.scans, world, simulated_08.keyframes, strict=True):
         np.testing.assert_allclose(scan.lidar_to_world, pose, atol=1e-6)  # poses.txt's 9 digits

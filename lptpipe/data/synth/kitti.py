@@ -10,8 +10,8 @@ turn, RangeNet++'s 64 x 2048), and written as lptpipe/data/kitti.py reads it:
     sequences/NN/calib.txt           P0..P3 (a KITTI-like camera; nothing here projects into it) and Tr
     sequences/NN/times.txt           seconds since the first scan
 
-Every scan is a keyframe, as in SemanticKITTI, but the world's keyframes are 0.5 s apart (2 Hz), not 0.1 s: the
-simulation labels its 2 Hz keyframes only. The nuScenes general classes the world paints are given the
+Every scan is a keyframe, as in SemanticKITTI, 0.1 s apart (10 Hz): the world's 20 Hz clock labels every other scan
+here, where the nuScenes layout labels every tenth (2 Hz). The nuScenes general classes the world paints are given the
 SemanticKITTI class of the same thing (RAW_ID_OF_GENERAL); the world has no poles, signs or trunks of their own
 (static.manmade and static.vegetation hold them), so those classes are absent, and moving objects keep their
 static class (the moving-* ids are not written).
@@ -35,6 +35,7 @@ from lptpipe.geometry.transforms import invert_transform
 
 KITTI_LAYOUT = "semantic-kitti"  # the marker's "version" of a dataset in this layout
 DEFAULT_SEQUENCES = ("00", "08")  # one of train, the validation sequence
+KEYFRAME_STRIDE = 2  # of the world's 20 Hz scan clock: KITTI's 10 Hz, every scan labelled
 HDL64E = LidarModel(elevation_deg=tuple(float(v) for v in np.linspace(-25.0, 3.0, 64)), firings_per_turn=2048)
 
 # The simulated sensor's frame is nuScenes' LIDAR_TOP (x to the right of the car, y ahead); KITTI's LiDAR frame has
@@ -121,7 +122,7 @@ def write_sequence(folder: Path, scene: SimulatedScene, labelled: bool) -> None:
 def sequence_spec(name: str, seed: int, keyframes: int, traffic: str) -> SceneSpec:
     # The scene name picks the world (naming.scene_rng uses its number): "kitti-08" is the world of scene-0008.
     return SceneSpec(name=f"kitti-{name}", seed=seed, keyframes=keyframes, traffic=traffic, sweeps=False,
-                     labelled=name not in SPLITS["test"], model=HDL64E)
+                     labelled=name not in SPLITS["test"], model=HDL64E, keyframe_stride=KEYFRAME_STRIDE)
 
 
 def make_kitti_dataset(

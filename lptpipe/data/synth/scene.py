@@ -42,6 +42,9 @@ class SceneSpec:
     sweeps: bool
     labelled: bool
     model: LidarModel = HDL32E
+    # 20 Hz scans from one labelled keyframe to the next: 10 is nuScenes' 2 Hz, 2 is KITTI's 10 Hz (where every scan
+    # is labelled).
+    keyframe_stride: int = naming.SCANS_PER_KEYFRAME
 
 
 @dataclass
@@ -69,15 +72,15 @@ def scan_time(index: int) -> float:
 
 def scan_times(spec: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
     """Scan indices (20 Hz, 0 = first keyframe) to simulate and whether each is a keyframe."""
-    n = (spec.keyframes - 1) * naming.SCANS_PER_KEYFRAME + 1
-    idx = np.arange(n) if spec.sweeps else np.arange(0, n, naming.SCANS_PER_KEYFRAME)
-    return idx, idx % naming.SCANS_PER_KEYFRAME == 0
+    n = (spec.keyframes - 1) * spec.keyframe_stride + 1
+    idx = np.arange(n) if spec.sweeps else np.arange(0, n, spec.keyframe_stride)
+    return idx, idx % spec.keyframe_stride == 0
 
 
 def plan_scene(spec: SceneSpec, attempt: int) -> Plan:
     rng = naming.scene_rng(spec.seed, spec.name, attempt, 0)
     location = naming.LOCATIONS[int(rng.integers(0, len(naming.LOCATIONS)))]
-    duration = (spec.keyframes - 1) * 0.5
+    duration = (spec.keyframes - 1) * 0.5 * spec.keyframe_stride / naming.SCANS_PER_KEYFRAME  # 0.5 s at 2 Hz
     speed = random_speed(rng)
     drive = float(speed.distance(np.array([duration]))[0])
     grid = make_street_grid(rng, span=drive + 250.0, right_hand=location[1])
