@@ -6,28 +6,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lptpipe.taxonomy import STUFF_CLASSES
+from lptpipe.label_space import LabelSpace, nuscenes_label_space
 
 
 @dataclass(frozen=True)
 class PanopticImage:
-    """A panoptic range image: challenge class and compact local instance id per pixel.
+    """A panoptic range image: class (of the dataset's label space) and compact local instance id per pixel.
 
     Instance ids are 1..K for thing pixels (0 for stuff, void and empty pixels); instance k has class
     `instance_class[k-1]` and confidence `instance_score[k-1]`. Local ids mean nothing outside their triplet.
     """
 
-    semantic: np.ndarray  # (H, W) uint8, challenge class 0..16 (0 = void)
+    semantic: np.ndarray  # (H, W) uint8, class 0..C-1 (0 = void; nuScenes: the challenge classes 0..16)
     instance: np.ndarray  # (H, W) uint16
-    instance_class: np.ndarray  # (K,) uint8, thing classes 1..10
+    instance_class: np.ndarray  # (K,) uint8, thing classes (nuScenes: 1..10)
     instance_score: np.ndarray  # (K,) float32
 
     @property
     def num_instances(self) -> int:
         return int(self.instance_class.shape[0])
 
-    def validate(self) -> None:
-        """Raise ValueError unless the image obeys the invariants the later stages rely on."""
+    def validate(self, label_space: LabelSpace | None = None) -> None:
+        """Raise ValueError unless the image obeys the invariants the later stages rely on (label_space: default
+        nuScenes')."""
+        last_thing = (label_space if label_space is not None else nuscenes_label_space()).last_thing
         k = self.num_instances
         if self.semantic.shape != self.instance.shape:
             raise ValueError(f"semantic {self.semantic.shape} and instance {self.instance.shape} shapes differ")
@@ -37,7 +39,7 @@ class PanopticImage:
         if np.any(self.semantic[thing] != self.instance_class[self.instance[thing].astype(np.int64) - 1]):
             raise ValueError("a thing pixel's class differs from its instance's class")
         rest = self.semantic[~thing]
-        if np.any((rest >= 1) & (rest <= 10)):
+        if np.any((rest >= 1) & (rest <= last_thing)):
             raise ValueError("a thing-class pixel has no instance")
 
 
@@ -77,9 +79,12 @@ class PanopticIds:
         return int(self.id_class.shape[0])
 
 
-def panoptic_ids(panoptic: PanopticImage) -> PanopticIds:
+def panoptic_ids(panoptic: PanopticImage, label_space: LabelSpace | None = None) -> PanopticIds:
+    """The ids of an image: 0 void, 1..K its instances, then one per stuff class of the label space (default
+    nuScenes'); a thing-class pixel without an instance is void."""
     k = panoptic.num_instances
-    stuff = np.asarray(STUFF_CLASSES, dtype=np.uint8)
+    space = label_space if label_space is not None else nuscenes_label_space()
+    stuff = np.asarray(space.stuff_classes, dtype=np.uint8)
     id_class = np.concatenate([[0], panoptic.instance_class.astype(np.uint8), stuff]).astype(np.uint8)
     id_instance = np.concatenate([[0], np.arange(1, k + 1), np.zeros(len(stuff))]).astype(np.uint16)
     stuff_id = np.zeros(256, dtype=np.int32)

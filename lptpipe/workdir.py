@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lptpipe.data.nuscenes import NuScenesReader, scan_point_count, share_index
+from lptpipe.data.dataset import Dataset, DatasetFormat
+from lptpipe.data.nuscenes import NuScenesReader, share_index
 from lptpipe.errors import LptpipeError
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.executors import RAY
@@ -25,6 +26,7 @@ from lptpipe.pipeline.status import CELL_DONE, record_found_damage, work_status
 from lptpipe.submission.install import install_submission
 from lptpipe.submission.validator import Problem
 from lptpipe.submission.writer import WrittenSubmission
+from lptpipe.taxonomy import LABEL_DIVISOR
 from lptpipe_stages import STAGES
 from lptpipe_stages.resources import PipelineResources
 from lptpipe_stages.stitch import SCHEMA
@@ -99,7 +101,7 @@ def future_data_problem(work_dir: Path, scenes: Sequence[str]) -> str | None:
     )
 
 
-def iter_scene_labels(work_dir: Path, reader: NuScenesReader, scene: str) -> Iterator[tuple[str, np.ndarray]]:
+def iter_scene_labels(work_dir: Path, reader: Dataset, scene: str) -> Iterator[tuple[str, np.ndarray]]:
     """(lidar token, uint16 labels) of every keyframe of a finished scene, in keyframe order."""
     path = Path(work_dir) / scene / f"{FINAL_STAGE}.parquet"
     keyframes = reader.scene(scene).keyframes
@@ -108,10 +110,23 @@ def iter_scene_labels(work_dir: Path, reader: NuScenesReader, scene: str) -> Ite
             raise WorkFileError(path, f"{src.num_row_groups} keyframes of labels for a scene of {len(keyframes)}")
         for i, scan in enumerate(keyframes):
             labels = column_numpy(src.read_row_group(i), "label")
-            expected = scan_point_count(scan.path)
+            expected = scan.num_points
             if labels.shape[0] != expected:
                 raise WorkFileError(path, f"keyframe {i}: {labels.shape[0]} labels for a scan of {expected} points")
             yield scan.token, labels
+
+
+def kitti_labels(work_dir: Path, reader: Dataset) -> Callable[[str], Iterator[tuple[int, np.ndarray, np.ndarray]]]:
+    """The finished labels of a work dir's sequences as the SemanticKITTI evaluator and submission take them:
+    sequence -> (scan index, learning class, instance id) per scan, the ids unique over the sequence whatever the
+    class (class * 1000 + track id itself; 0 where a point has no track)."""
+
+    def frames(scene: str) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+        for index, (_, labels) in enumerate(iter_scene_labels(work_dir, reader, scene)):
+            labels = labels.astype(np.uint32)
+            yield index, (labels // LABEL_DIVISOR).astype(np.uint8), np.where(labels % LABEL_DIVISOR > 0, labels, 0)
+
+    return frames
 
 
 class WorkDirPredictions:
@@ -120,7 +135,7 @@ class WorkDirPredictions:
     Reads one scene's stitch output at a time, in the order the evaluator asks for keyframes.
     """
 
-    def __init__(self, work_dir: Path, reader: NuScenesReader, scenes: Sequence[str]) -> None:
+    def __init__(self, work_dir: Path, reader: Dataset, scenes: Sequence[str]) -> None:
         unfinished = unfinished_scenes(work_dir, scenes)
         if unfinished:
             raise IncompleteRunError(describe_unfinished(work_dir, unfinished, f"the {len(scenes)} scored"))
@@ -147,7 +162,8 @@ SHARED_INDEX_DIR = ".lptpipe-index"
 def pipeline_resources(settings: RunSettings, index_cache: Path | None = None) -> PipelineResources:
     return PipelineResources(dataroot=settings.dataroot, version=settings.version, checkpoint=settings.checkpoint,
                              allow_symlinks_outside=settings.allow_symlinks_outside,
-                             index_cache=str(index_cache) if index_cache is not None else None)
+                             index_cache=str(index_cache) if index_cache is not None else None,
+                             dataset_format=settings.dataset_format)
 
 
 def execute(
@@ -177,7 +193,7 @@ def execute(
     if ray_address is None and executor == settings.executor:
         ray_address = settings.ray_address
     index_cache = None
-    if executor == RAY:
+    if executor == RAY and settings.dataset_format == DatasetFormat.nuscenes:  # a KITTI root has no index to share
         index_cache = Path(work_dir).resolve() / SHARED_INDEX_DIR
         share_index(settings.dataroot, settings.version, index_cache,
                     allow_symlinks_outside=settings.allow_symlinks_outside)

@@ -17,7 +17,7 @@ from lptpipe.geometry.accumulate import MemberScan, check_num_scans, merge_scans
 from lptpipe.pipeline.errors import WorkFileError
 from lptpipe.pipeline.parquet_io import RowGroupWriter, parquet_schema
 from lptpipe.pipeline.stage import Stage, StageContext
-from lptpipe_stages.resources import PipelineResources, keyframe_scan_files, table_files
+from lptpipe_stages.resources import PipelineResources, keyframe_scan_files, scene_input_files
 
 SCHEMA = pa.schema(
     [
@@ -35,7 +35,7 @@ SCHEMA = pa.schema(
 
 
 def inputs(scene: str, params: Mapping[str, Any], resources: PipelineResources) -> list[Path]:
-    return table_files(resources) + keyframe_scan_files(scene, resources)
+    return scene_input_files(scene, resources) + keyframe_scan_files(scene, resources)
 
 
 def num_scans_of(path: Path) -> int:

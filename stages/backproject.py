@@ -20,7 +20,7 @@ from lptpipe_stages import infer, project
 
 SCHEMA = pa.schema(
     [
-        ("semantic", pa.uint8()),  # challenge class, 0 = void
+        ("semantic", pa.uint8()),  # class of the dataset's label space, 0 = void
         ("instance", pa.uint16()),  # local instance id of the triplet, 0 for stuff and void
     ]
 )
@@ -40,6 +40,7 @@ def check_params(params: Mapping[str, Any]) -> None:
 
 def run(ctx: StageContext) -> None:
     knn = {name: ctx.params[name] for name in ("window", "k", "cutoff", "sigma")}
+    label_space = ctx.resources.label_space
     height, width = project.image_size(ctx.upstream_path("project"))
     with (
         RowGroupReader(ctx.upstream_path("project"), project.SCHEMA) as proj,
@@ -54,7 +55,7 @@ def run(ctx: StageContext) -> None:
             cols = column_numpy(p, "col").astype(np.int32)
             ranges = column_numpy(p, "range")
             kept = column_numpy(p, "kept").astype(bool)
-            ids = panoptic_ids(infer.panoptic_from_columns(inf.read_row_group(t), height, width))
+            ids = panoptic_ids(infer.panoptic_from_columns(inf.read_row_group(t), height, width), label_space)
             votes = knn_vote(
                 range_image_of_kept(rows, cols, ranges, kept, height, width),
                 ids.image,

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from lptpipe.data.dataset import DatasetFormat
 from lptpipe.geometry.projection import range_image
 from lptpipe.inference.backend import InferenceBackend, TripletInput
 from lptpipe.inference.oracle import OracleBackend
@@ -22,7 +23,7 @@ from lptpipe.pipeline.parquet_io import RowGroupReader, RowGroupWriter, column_n
 from lptpipe.pipeline.prefetch import prefetch
 from lptpipe.pipeline.stage import Stage, StageContext
 from lptpipe_stages import accumulate, project
-from lptpipe_stages.resources import PipelineResources, keyframe_label_files, table_files
+from lptpipe_stages.resources import PipelineResources, keyframe_label_files, scene_input_files
 
 SCHEMA = pa.schema(
     [
@@ -41,9 +42,11 @@ _LOADED: dict[tuple[Any, ...], InferenceBackend] = {}
 
 def make_backend(params: InferParams, resources: PipelineResources) -> InferenceBackend:
     if params.backend == "oracle":
-        return OracleBackend(seed=params.seed, input_size=params.oracle_input_size)
-    from lptpipe.inference.model_backend import ModelBackend, resolve_checkpoint
+        return OracleBackend(seed=params.seed, input_size=params.oracle_input_size, label_space=resources.label_space)
+    from lptpipe.inference.model_backend import ModelBackend, check_label_space, resolve_checkpoint
 
+    if resources.dataset_format != DatasetFormat.nuscenes:  # the nuScenes label space needs no dataset opened
+        check_label_space(resources.label_space, resources.reader.location)
     checkpoint = resolve_checkpoint(resources.checkpoint)
     stat = checkpoint.stat()
     fusion = params.fusion_overrides()
@@ -73,7 +76,7 @@ def check_params(params: Mapping[str, Any]) -> InferParams:
 
 def inputs(scene: str, params: Mapping[str, Any], resources: PipelineResources) -> list[Path]:
     if InferParams.from_mapping(params).backend == "oracle":
-        return table_files(resources) + keyframe_label_files(scene, resources)
+        return scene_input_files(scene, resources) + keyframe_label_files(scene, resources)
     from lptpipe.inference.model_backend import resolve_checkpoint
 
     return [resolve_checkpoint(resources.checkpoint)]
@@ -135,8 +138,8 @@ def _triplets(ctx: StageContext, needs_gt: bool) -> Iterator[TripletInput]:
                     del labels[old]
                 for i in members:
                     if int(i) not in labels:
-                        labels[int(i)] = keyframes[int(i)].load_panoptic()
-                gt = np.empty(len(scans), dtype=np.uint16)
+                        labels[int(i)] = keyframes[int(i)].load_ground_truth()
+                gt = np.empty(len(scans), dtype=np.uint32)
                 point = column_numpy(a, "point")
                 for i in members:
                     sel = scans == i

@@ -1,9 +1,9 @@
 """stitch: scene-wide track ids, by the streaming reducer over consecutive triplets.
 
 One row group per keyframe, in keyframe order: the final label of every point of that keyframe's
-scan (challenge class * 1000 + track id), as the submission encodes it. With stitch.later_view_vote the
-labels of a scan are voted from every triplet that holds it (lptpipe/tracking/later_views.py), so a
-keyframe is written two triplets after its own.
+scan (class * 1000 + track id, in the dataset's label space), as the nuScenes submission encodes it. With
+stitch.later_view_vote the labels of a scan are voted from every triplet that holds it
+(lptpipe/tracking/later_views.py), so a keyframe is written two triplets after its own.
 """
 
 from __future__ import annotations
@@ -50,9 +50,11 @@ def check_params(params: Mapping[str, Any]) -> None:
 
 def run(ctx: StageContext) -> None:
     params = StitchParams.from_mapping(ctx.params)
-    stitcher = TrackStitcher(params, num_scans=accumulate.num_scans_of(ctx.upstream_path("accumulate")))
+    label_space = ctx.resources.label_space
+    stitcher = TrackStitcher(params, num_scans=accumulate.num_scans_of(ctx.upstream_path("accumulate")),
+                             label_space=label_space)
     # With the vote, a scan waits for every later triplet that holds it.
-    later = LaterViewVote(stitcher.num_scans - 1 if params.later_view_vote else 0)
+    later = LaterViewVote(stitcher.num_scans - 1 if params.later_view_vote else 0, label_space)
     reused = 0
     written = 0
     with (

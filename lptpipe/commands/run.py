@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from lptpipe.data.dataset import FORMAT_HELP, DatasetFormat
 from lptpipe.data.tables import ALLOW_SYMLINKS_HELP
 from lptpipe.errors import ConfigError
 from lptpipe.paths import check_not_precious
@@ -21,14 +22,19 @@ if TYPE_CHECKING:
 
 
 def run(
-    data: Annotated[Path, typer.Option("--data", help="nuScenes dataset root (holds samples/, panoptic/, v1.0-*/).")],
-    version: Annotated[str, typer.Option("--version", help="Table version: v1.0-mini, v1.0-trainval or v1.0-test.")],
+    data: Annotated[Path, typer.Option("--data", help="Dataset root: nuScenes (holds samples/, panoptic/, v1.0-*/) "
+                                       "or SemanticKITTI (holds sequences/).")],
     work: Annotated[Path, typer.Option("--work", help="Work dir: per-scene Parquet intermediates and manifests.")],
+    version: Annotated[str | None, typer.Option("--version", help="nuScenes table version: v1.0-mini, v1.0-trainval "
+                                                "or v1.0-test (a SemanticKITTI root has none).")] = None,
+    dataset_format: Annotated[DatasetFormat | None, typer.Option("--format", help=FORMAT_HELP)] = None,
     scene: Annotated[
-        list[str] | None, typer.Option("--scene", help="A scene name (repeat for several). Excludes --split.")
+        list[str] | None, typer.Option("--scene", help="A scene name, or a KITTI sequence (08); repeat for several. "
+                                       "Excludes --split.")
     ] = None,
     split: Annotated[
-        str | None, typer.Option("--split", help="An official split (mini_val, val, test, ...): all its scenes.")
+        str | None, typer.Option("--split", help="An official split (nuScenes: mini_val, val, test, ...; "
+                                 "SemanticKITTI: train, valid, test): all its scenes.")
     ] = None,
     backend: Annotated[
         str | None,
@@ -80,8 +86,8 @@ def run(
     benchmarks/RESULTS.md) unless --method-defaults; a --set wins over both. The work dir records which.
     """
     from lptpipe.config_files import official_splits
-    from lptpipe.data.nuscenes import NuScenesReader, check_scene_names
-    from lptpipe.inference.model_backend import check_checkpoint_option
+    from lptpipe.data.dataset import open_dataset, select_scenes
+    from lptpipe.inference.model_backend import check_checkpoint_option, check_label_space
     from lptpipe.pipeline.fingerprint import DigestCache
     from lptpipe.pipeline.graph import StageGraph
     from lptpipe.pipeline.run_config import RunSettings, record_settings, settings_line, with_recommended
@@ -92,10 +98,9 @@ def run(
         raise ConfigError("give either --scene (one or more) or --split")
     StageGraph(STAGES).select(from_stage, only_stage)  # an unknown stage fails here, before anything is recorded
     check_not_precious(work, "--work", dataset_root=data, effect="a run writes its intermediates and manifests there")
-    reader = NuScenesReader(data, version, allow_symlinks_outside=allow_symlinks_outside)
-    scenes = reader.split_scene_names(split) if split else list(dict.fromkeys(scene or []))
-    check_scene_names(reader, scenes)
-    if split and len(scenes) < len(official_splits()[split]):
+    reader = open_dataset(data, dataset_format, version, allow_symlinks_outside=allow_symlinks_outside)
+    scenes = reader.split_scene_names(split) if split else select_scenes(reader, scene or [])
+    if split and reader.format == DatasetFormat.nuscenes and len(scenes) < len(official_splits()[split]):
         typer.echo(f"note: {Path(data) / version} holds {len(scenes)} of the {len(official_splits()[split])} scenes "
                    f"of split {split}; running those (submit and eval take whole splits only)", err=True)
     overrides = list(set_ or [])
@@ -103,7 +108,7 @@ def run(
         overrides.append(f"infer.backend={backend}")
     settings = RunSettings(
         dataroot=str(Path(data).resolve()),
-        version=version,
+        version=version or "",
         scenes=tuple(scenes),
         overrides=tuple(overrides),
         checkpoint=str(Path(checkpoint).resolve()) if checkpoint else None,
@@ -112,14 +117,20 @@ def run(
         executor=str(executor),
         ray_address=ray_address,
         allow_symlinks_outside=allow_symlinks_outside,
+        dataset_format=reader.format,
     )
     settings = with_recommended(settings, STAGES, method_defaults)
     params = settings.checked_params(STAGES)  # a bad --set fails here, before anything is recorded
-    if params["infer"]["backend"] == "oracle" and not reader.has_panoptic:
+    lacking = [s for s in scenes if not reader.has_ground_truth(s)] if params["infer"]["backend"] == "oracle" else []
+    if lacking:
+        files = "labels/" if reader.format == DatasetFormat.kitti else "panoptic.json"
+        shown = ", ".join(lacking[:5]) + (", ..." if len(lacking) > 5 else "")
         raise ConfigError(
-            f"{Path(data) / version}: no panoptic ground truth (panoptic.json), so the oracle backend cannot run "
+            f"{reader.location}: no panoptic ground truth ({files}) for {shown}, so the oracle backend cannot run "
             f"on {split or 'these scenes'}; use --backend model"
         )
+    if params["infer"]["backend"] == "model":
+        check_label_space(reader.label_space, reader.location)
     check_checkpoint_option(checkpoint, params)
     digests = DigestCache()  # the raw inputs are hashed once, for the --only check and the run
     if only_stage is not None:

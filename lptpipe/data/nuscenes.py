@@ -31,6 +31,8 @@ from lptpipe.data.npz import MissingKeyError, read_npz_array
 from lptpipe.data.tables import ALLOW_SYMLINKS_OPTION, Table, check_chains, outside_link
 from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.geometry.transforms import make_transform
+from lptpipe.label_space import LabelSpace, nuscenes_label_space
+from lptpipe.taxonomy import load_taxonomy
 
 log = logging.getLogger("lptpipe.data")
 
@@ -42,6 +44,8 @@ REQUIRED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sen
 # 3: a folder of one file per scene; 2: the tables checked field by field (tables.py), where 1 may hold what 2 refuses
 INDEX_FORMAT = 3
 INDEX_META = "index.json"
+# The tables a scene's stages depend on: a changed pose or file name must rerun them.
+SCENE_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor")
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,11 @@ class Scan:
     def sensor_to_global(self) -> np.ndarray:
         return self.ego_to_global @ self.sensor_to_ego
 
+    @property
+    def num_points(self) -> int:
+        """The scan's point count, from its file's size."""
+        return scan_point_count(self.path)
+
     def load_points(self) -> PointCloud:
         return read_points(self.path)
 
@@ -91,6 +100,16 @@ class Scan:
         if num_points is None:
             num_points = scan_point_count(self.path)
         return read_panoptic(self.panoptic_path, num_points)
+
+    @property
+    def ground_truth_path(self) -> Path | None:
+        """The file load_ground_truth reads (the panoptic labels), None where there is none."""
+        return self.panoptic_path
+
+    def load_ground_truth(self, num_points: int | None = None) -> np.ndarray:
+        """The panoptic ground truth in the challenge classes, as the stages take it from any dataset: (N,) uint32
+        class << 16 | instance (lptpipe.label_space.ground_truth_labels), instance 0 on stuff and ignored points."""
+        return load_taxonomy().ground_truth(self.load_panoptic(num_points))
 
     def load_lidarseg(self, num_points: int | None = None) -> np.ndarray:
         if self.lidarseg_path is None:
@@ -495,6 +514,40 @@ class NuScenesReader:
     def scene_names(self) -> tuple[str, ...]:
         """Scene names in scene.json order."""
         return tuple(self._meta["scenes"])
+
+    # What every dataset of the pipeline answers (lptpipe/data/dataset.py).
+    format: ClassVar[str] = "nuscenes"
+    sensor: ClassVar[str] = "hdl32e"  # manifests/sensors.toml
+
+    @property
+    def label_space(self) -> LabelSpace:
+        return nuscenes_label_space()
+
+    @property
+    def location(self) -> Path:
+        """The folder messages name for the dataset: the table folder of the version."""
+        return self.dataroot / self.version
+
+    def has_ground_truth(self, name: str) -> bool:
+        """Whether the scene has panoptic ground truth: every scene of a version with panoptic.json has."""
+        return self.has_panoptic
+
+    def scene_input_files(self, name: str) -> list[Path]:
+        """The files besides the scans that a scene's stages read: the tables its poses and file names come from."""
+        return [self.dataroot / self.version / f"{table}.json" for table in SCENE_TABLES]
+
+    def ground_truth_files(self, name: str) -> list[Path]:
+        """The panoptic ground truth of every keyframe; DatasetError where there is none (the test split)."""
+        out = []
+        for i, scan in enumerate(self.scene(name).keyframes):
+            if scan.panoptic_path is None:
+                raise DatasetError(
+                    self.location / "panoptic.json",
+                    f"scene {name}: keyframe {i} ({scan.token}) has no panoptic ground truth; the oracle backend "
+                    "needs ground truth and cannot run on a split without it (test): use --backend model",
+                )
+            out.append(scan.panoptic_path)
+        return out
 
     @property
     def has_panoptic(self) -> bool:

@@ -20,7 +20,9 @@ class TripletInput:
     triplet: int  # keyframe index of the current scan
     image: np.ndarray  # (5, H, W) float32 [range, intensity, x, y, z], range -1 on empty pixels
     pixel_point: np.ndarray  # (H, W) int32 accumulated point kept at each pixel, -1 where empty
-    ground_truth: np.ndarray | None  # (P,) uint16 general panoptic labels of the accumulated points (oracle only)
+    # (P,) uint32 class << 16 | instance of the accumulated points in the dataset's label space (oracle only;
+    # lptpipe.label_space.ground_truth_labels)
+    ground_truth: np.ndarray | None
 
 
 class InferenceBackend(Protocol):

@@ -25,6 +25,7 @@ import lptpipe
 from lptpipe.device import parse_torch_device, usable_device
 from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
+from lptpipe.label_space import LabelSpace, nuscenes_label_space
 from lptpipe.model.checkpoint import check_checkpoint, load_checkpoint, read_checkpoint_metadata
 from lptpipe.model.efficientlpt import EfficientLPT, PanopticPrediction
 from lptpipe.model.flip_inference import flip_range_image
@@ -104,6 +105,17 @@ def check_checkpoint_fits(path: str | Path | None, params: Mapping[str, Mapping[
         raise ConfigError(f"{checkpoint}: the network was trained on range images this run's projection does not "
                           f"make ({shown}): run with {sets}, or with a checkpoint trained on these")
     return checkpoint
+
+
+def check_label_space(label_space: LabelSpace, location: str | Path) -> None:
+    """ConfigError unless the networks lptpipe builds label this label space: they label nuScenes' 16 challenge
+    classes (lptpipe.model.efficientlpt), so a dataset in another label space runs with the oracle only."""
+    if label_space.name != nuscenes_label_space().name:
+        raise ConfigError(
+            f"{location}: its labels are in the {label_space.name} label space ({label_space.num_classes - 1} "
+            f"classes), and the model backend's networks label nuScenes' 16 challenge classes; run it with "
+            f"--backend oracle"
+        )
 
 
 def parse_device(device: str, autocast: bool) -> torch.device:

@@ -17,8 +17,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from lptpipe.inference.backend import TripletInput
+from lptpipe.label_space import GROUND_TRUTH_SHIFT, LabelSpace, nuscenes_label_space, split_ground_truth
 from lptpipe.panoptic_image import PanopticImage
-from lptpipe.taxonomy import LABEL_DIVISOR, load_taxonomy
+from lptpipe.taxonomy import load_taxonomy
 
 
 def oracle_rng(seed: int, scene: str, triplet: int) -> np.random.Generator:
@@ -27,19 +28,25 @@ def oracle_rng(seed: int, scene: str, triplet: int) -> np.random.Generator:
 
 
 def oracle_panoptic(pixel_point: np.ndarray, gt_general: np.ndarray, rng: np.random.Generator) -> PanopticImage:
+    """oracle_image of nuScenes panoptic ground truth (gt_general: (P,) uint16 general class * 1000 + instance)."""
+    return oracle_image(pixel_point, load_taxonomy().ground_truth(gt_general), rng, nuscenes_label_space())
+
+
+def oracle_image(pixel_point: np.ndarray, ground_truth: np.ndarray, rng: np.random.Generator,
+                 label_space: LabelSpace) -> PanopticImage:
     """Panoptic image from the ground truth of the point each pixel keeps.
 
     pixel_point: (H, W) int32, the accumulated point index per pixel, -1 where empty.
-    gt_general: (P,) uint16 ground-truth labels of the accumulated points (general class * 1000 + instance).
-    Things are identified by (class, scene-level instance), so one object seen in several member scans
-    of the triplet is one local instance, as a network that sees the merged cloud would label it.
+    ground_truth: (P,) uint32 labels of the accumulated points, class << 16 | instance in the label space
+    (lptpipe.label_space.ground_truth_labels). Things are identified by (class, scene-level instance), so one object
+    seen in several member scans of the triplet is one local instance, as a network that sees the merged cloud would
+    label it.
     """
-    taxonomy = load_taxonomy()
     occupied = pixel_point >= 0
-    labels = gt_general[pixel_point[occupied]].astype(np.int64)
-    sem_points = taxonomy.general_to_challenge[labels // LABEL_DIVISOR]
-    thing = (sem_points >= 1) & (sem_points < taxonomy.min_stuff_challenge_id)
-    key = sem_points.astype(np.int64) * LABEL_DIVISOR + labels % LABEL_DIVISOR
+    key = ground_truth[pixel_point[occupied]]
+    sem_points = split_ground_truth(key)[0]
+    thing = label_space.is_thing(sem_points)
+    key = key.astype(np.int64)
     unique_keys, inverse = np.unique(np.where(thing, key, -1), return_inverse=True)
     thing_keys = unique_keys[unique_keys >= 0]
     k = len(thing_keys)
@@ -49,7 +56,7 @@ def oracle_panoptic(pixel_point: np.ndarray, gt_general: np.ndarray, rng: np.ran
     permutation = rng.permutation(k) + 1
     new_ids[offset:] = permutation
     instance_class = np.zeros(k, dtype=np.uint8)
-    instance_class[permutation - 1] = (thing_keys // LABEL_DIVISOR).astype(np.uint8)
+    instance_class[permutation - 1] = (thing_keys >> GROUND_TRUTH_SHIFT).astype(np.uint8)
 
     semantic = np.zeros(pixel_point.shape, dtype=np.uint8)
     instance = np.zeros(pixel_point.shape, dtype=np.uint16)
@@ -78,13 +85,16 @@ class OracleBackend:
     """InferenceBackend that rasterises the ground truth, with seeded per-triplet renumbering.
 
     input_size: None for the native image; (h, w) for the ceiling of a network of that input size
-    (InferParams.oracle_input_size).
+    (InferParams.oracle_input_size). label_space: the classes of the triplets' ground truth (default nuScenes'),
+    which comes as class << 16 | instance (TripletInput.ground_truth).
     """
 
     name = "oracle"
 
-    def __init__(self, seed: int = 0, input_size: Sequence[int] | None = None) -> None:
+    def __init__(self, seed: int = 0, input_size: Sequence[int] | None = None,
+                 label_space: LabelSpace | None = None) -> None:
         self.seed = int(seed)
+        self.label_space = label_space if label_space is not None else nuscenes_label_space()
         if input_size is not None and (len(input_size) != 2 or min(input_size) < 1):
             raise ValueError(f"input_size must be (height, width) of positive ints, got {input_size!r}")
         self.input_size = None if input_size is None else (int(input_size[0]), int(input_size[1]))
@@ -100,9 +110,8 @@ class OracleBackend:
         for item in batch:
             if item.ground_truth is None:
                 raise ValueError(f"scene {item.scene} triplet {item.triplet}: the oracle backend needs ground truth")
-            panoptic = oracle_panoptic(
-                item.pixel_point, item.ground_truth, oracle_rng(self.seed, item.scene, item.triplet)
-            )
+            panoptic = oracle_image(item.pixel_point, item.ground_truth,
+                                    oracle_rng(self.seed, item.scene, item.triplet), self.label_space)
             if self.input_size is not None:
                 panoptic = oracle_at_input_size(panoptic, item.pixel_point, self.input_size)
             out.append(panoptic)

@@ -16,7 +16,7 @@ from typing import Any
 
 from lptpipe import __version__
 from lptpipe.atomic import atomic_write_text
-from lptpipe.data.nuscenes import NuScenesReader
+from lptpipe.data.dataset import Dataset, DatasetFormat, open_dataset, sensor_of
 from lptpipe.errors import ConfigError
 from lptpipe.overrides import apply_overrides
 from lptpipe.paths import check_folder_target
@@ -98,10 +98,17 @@ class RunSettings:
     # run's settings come from (SETTINGS_SOURCES); a run.json from before they were recorded reads as none.
     recommended: tuple[str, ...] = ()
     settings_source: str = "none"
+    # The dataset's layout (lptpipe.data.dataset.DatasetFormat); a run.json from before it was recorded is nuScenes.
+    dataset_format: str = DatasetFormat.nuscenes.value
 
-    def reader(self) -> NuScenesReader:
+    def reader(self) -> Dataset:
         """The dataset of the run, opened as the run opened it."""
-        return NuScenesReader(self.dataroot, self.version, allow_symlinks_outside=self.allow_symlinks_outside)
+        return open_dataset(self.dataroot, self.dataset_format, self.version,
+                            allow_symlinks_outside=self.allow_symlinks_outside)
+
+    @property
+    def sensor(self) -> str:
+        return sensor_of(self.dataset_format)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -117,6 +124,7 @@ class RunSettings:
             "allow_symlinks_outside": self.allow_symlinks_outside,
             "recommended": list(self.recommended),
             "settings_source": self.settings_source,
+            "format": self.dataset_format,
         }
 
     @classmethod
@@ -135,6 +143,7 @@ class RunSettings:
                 allow_symlinks_outside=data.get("allow_symlinks_outside", False),
                 recommended=tuple(data.get("recommended", ())),
                 settings_source=data.get("settings_source", "none"),
+                dataset_format=data.get("format", DatasetFormat.nuscenes.value),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise WorkFileError(path, f"run settings are incomplete or malformed ({e})") from None
@@ -159,6 +168,9 @@ class RunSettings:
         if not isinstance(settings.allow_symlinks_outside, bool):
             raise WorkFileError(path, f"run settings: 'allow_symlinks_outside' must be true or false, got "
                                       f"{settings.allow_symlinks_outside!r}")
+        if settings.dataset_format not in set(DatasetFormat):
+            raise WorkFileError(path, f"run settings: 'format' must be one of {', '.join(DatasetFormat)}, got "
+                                      f"{settings.dataset_format!r}")
         if settings.settings_source not in SETTINGS_SOURCES:
             raise WorkFileError(path, f"run settings: 'settings_source' must be one of "
                                       f"{', '.join(SETTINGS_SOURCES)}, got {settings.settings_source!r}")
@@ -168,8 +180,9 @@ class RunSettings:
         return settings
 
     def params(self) -> StageParams:
-        """The stage defaults, then the recommended settings, then the overrides: a --set wins over both."""
-        return apply_overrides(load_stage_defaults(), [*self.recommended, *self.overrides])
+        """The stage defaults (with the dataset sensor's: manifests/sensors.toml), then the recommended settings, then
+        the overrides: a --set wins over all."""
+        return apply_overrides(load_stage_defaults(sensor=self.sensor), [*self.recommended, *self.overrides])
 
     def checked_params(self, stages: Sequence[Stage]) -> StageParams:
         """params(), each section checked by its stage (ConfigError): what a new run must pass before it is
@@ -196,6 +209,11 @@ def record_settings(work_dir: Path, settings: RunSettings, notes: list[str] | No
     work_dir = Path(work_dir)
     if (work_dir / RUN_CONFIG_NAME).exists():
         old = load_settings(work_dir)
+        if old.dataset_format != settings.dataset_format:
+            raise ConfigError(
+                f"{work_dir} holds a run of the {old.dataset_format} dataset {old.dataroot}; it cannot also hold the "
+                f"{settings.dataset_format} dataset {settings.dataroot}: use another --work"
+            )
         if old.version != settings.version:
             raise ConfigError(
                 f"{work_dir} holds a run of {old.dataroot} ({old.version}); it cannot also hold "
@@ -254,7 +272,7 @@ def with_recommended(settings: RunSettings, stages: Sequence[Stage], method_defa
     from lptpipe.inference.model_backend import resolve_checkpoint
     from lptpipe.model.checkpoint import read_recommended_settings
 
-    defaults = load_stage_defaults()
+    defaults = load_stage_defaults(sensor=settings.sensor)
     # The backend is the user's: a checkpoint may not recommend one (NOT_RECOMMENDABLE).
     backend = apply_overrides(defaults, list(settings.overrides))["infer"]["backend"]
     asked = "method-defaults" if method_defaults else "none"

@@ -32,25 +32,25 @@ from collections.abc import Sequence
 import numpy as np
 
 from lptpipe.errors import ConfigError
-from lptpipe.taxonomy import LABEL_DIVISOR, THING_CLASSES
+from lptpipe.label_space import LabelSpace, nuscenes_label_space
+from lptpipe.taxonomy import LABEL_DIVISOR
 from lptpipe.tracking.stitch import has_track
 
-_LAST_THING = THING_CLASSES[-1]
 
-
-def vote_labels(own: np.ndarray, later: Sequence[np.ndarray]) -> np.ndarray:
-    """A scan's final labelling from its own triplet's and the later triplets' (nearest first), all (n,)."""
+def vote_labels(own: np.ndarray, later: Sequence[np.ndarray], last_thing: int) -> np.ndarray:
+    """A scan's final labelling from its own triplet's and the later triplets' (nearest first), all (n,);
+    last_thing: the label space's (things are the classes 1..last_thing)."""
     for view in later:
         if view.shape != own.shape:
             raise ValueError(f"a later view holds {view.shape[0]} points where the scan has {own.shape[0]}")
     out = np.asarray(own).copy()
-    not_stuff = out.astype(np.int64) // LABEL_DIVISOR <= _LAST_THING
+    not_stuff = out.astype(np.int64) // LABEL_DIVISOR <= last_thing
     if len(later) >= 2:
-        agree = (later[0] == later[1]) & has_track(later[0]) & not_stuff
+        agree = (later[0] == later[1]) & has_track(later[0], last_thing) & not_stuff
         out[agree] = later[0][agree]
     for view in later:
         void = out.astype(np.int64) // LABEL_DIVISOR == 0
-        take = void & has_track(view)
+        take = void & has_track(view, last_thing)
         out[take] = view[take]
     return out
 
@@ -62,10 +62,11 @@ class LaterViewVote:
     holds a scan (2 for triplets).
     """
 
-    def __init__(self, num_later: int) -> None:
+    def __init__(self, num_later: int, label_space: LabelSpace | None = None) -> None:
         if isinstance(num_later, bool) or not isinstance(num_later, int) or num_later < 0:
             raise ConfigError(f"the later views of a scan must be an integer >= 0, got {num_later!r}")
         self.num_later = num_later
+        self.last_thing = (label_space if label_space is not None else nuscenes_label_space()).last_thing
         self._own: dict[int, np.ndarray] = {}           # scan index -> its own triplet's labelling
         self._later: dict[int, list[np.ndarray]] = {}   # scan index -> later triplets' labellings, nearest first
 
@@ -88,4 +89,4 @@ class LaterViewVote:
         return [(s, self._emit(s)) for s in sorted(self._own)]
 
     def _emit(self, scan: int) -> np.ndarray:
-        return vote_labels(self._own.pop(scan), self._later.pop(scan))
+        return vote_labels(self._own.pop(scan), self._later.pop(scan), self.last_thing)

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lptpipe.taxonomy import LABEL_DIVISOR, NUM_CHALLENGE_CLASSES
+from lptpipe.taxonomy import LABEL_DIVISOR
 
-# Global labels are class * 1000 + id < 17 * 1000, so a pair (local index, global label) packs into one int64.
-_PAIR_BASE = NUM_CHALLENGE_CLASSES * LABEL_DIVISOR
+# Above every class * 1000 + id label of any label space (uint16), so one int64 holds a (local, global) pair.
+_PAIR_BASE = 1 << 16
 
 
 @dataclass(frozen=True)

@@ -36,11 +36,13 @@ from typing import Any
 import numpy as np
 
 from lptpipe.errors import ConfigError
-from lptpipe.taxonomy import LABEL_DIVISOR, MAX_INSTANCE_ID, NUM_CHALLENGE_CLASSES, THING_CLASSES
+from lptpipe.label_space import LabelSpace, nuscenes_label_space
+from lptpipe.taxonomy import LABEL_DIVISOR, MAX_INSTANCE_ID
 from lptpipe.tracking.ids import IdReused, StitchError, TrackIdAllocator
 from lptpipe.tracking.matching import count_overlaps, match_one_to_one
 
-_FIRST_THING, _LAST_THING = THING_CLASSES[0], THING_CLASSES[-1]
+# Things are the classes 1..last_thing in every label space (lptpipe/label_space.py).
+_FIRST_THING = 1
 
 
 @dataclass(frozen=True)
@@ -106,7 +108,7 @@ class TrackStitcher:
     """Streaming reducer over the triplets of one scene, oldest first.
 
     num_scans: the triplet size (accumulate.num_scans); the newest num_scans - 1 member scans of each
-    triplet are kept, as the next triplet shares them.
+    triplet are kept, as the next triplet shares them. label_space: the dataset's classes (default nuScenes').
     """
 
     def __init__(
@@ -115,12 +117,14 @@ class TrackStitcher:
         *,
         num_scans: int = 3,
         max_id: int = MAX_INSTANCE_ID,
+        label_space: LabelSpace | None = None,
     ) -> None:
         if num_scans < 1:
             raise ConfigError(f"num_scans must be at least 1, got {num_scans}")
         self.params = params if params is not None else StitchParams()
         self.num_scans = num_scans
-        self._ids = TrackIdAllocator(NUM_CHALLENGE_CLASSES, max_id)
+        self.label_space = label_space if label_space is not None else nuscenes_label_space()
+        self._ids = TrackIdAllocator(self.label_space.num_classes, max_id)
         self._stored: dict[int, np.ndarray] = {}   # scan index -> (n,) uint16 global panoptic label
         self._last_scan = -1
         self._triplets = 0
@@ -137,7 +141,7 @@ class TrackStitcher:
         semantic = np.concatenate(semantics).astype(np.int64)
         instance = np.concatenate(instances).astype(np.int64)
 
-        local, local_class = _index_local_instances(semantic, instance, current)
+        local, local_class = _index_local_instances(semantic, instance, current, self.label_space.last_thing)
         num_local = local_class.shape[0]
 
         # Votes from the points this triplet shares with the previous one.
@@ -152,7 +156,7 @@ class TrackStitcher:
                     f"keyframe {current}: scan {scan} has {sizes[m]} points here but {previous.shape[0]} "
                     f"in the previous triplet; shared scans must hold the same points in the same order"
                 )
-            previous_tracks[scan] = _thing_track_labels(previous)
+            previous_tracks[scan] = _thing_track_labels(previous, self.label_space.last_thing)
             shared_local.append(local[starts[m]:starts[m + 1]])
             shared_global.append(previous_tracks[scan])
         if shared_local:
@@ -193,7 +197,8 @@ class TrackStitcher:
         stored = {scan_indices[m]: label[starts[m]:starts[m + 1]].copy() for m in range(keep_from, len(scan_indices))}
         for scan, lost_labels in lost.items():
             if scan in stored:
-                _carry_lost_tracks(stored[scan], self._stored[scan], previous_tracks[scan], lost_labels)
+                _carry_lost_tracks(stored[scan], self._stored[scan], previous_tracks[scan], lost_labels,
+                                   self.label_space.last_thing)
         self._stored = stored
         self._last_scan = current
         self._triplets += 1
@@ -217,7 +222,7 @@ class TrackStitcher:
         return int(sum(a.nbytes for a in self._stored.values()) + self._ids.nbytes)
 
     def summary(self) -> StitchSummary:
-        used = {c: self._ids.ids_used(c) for c in THING_CLASSES if self._ids.ids_used(c) > 0}
+        used = {c: self._ids.ids_used(c) for c in self.label_space.thing_classes if self._ids.ids_used(c) > 0}
         return StitchSummary(
             triplets=self._triplets,
             stored_scans=tuple(sorted(self._stored)),
@@ -245,9 +250,9 @@ class TrackStitcher:
                 )
             if not (np.issubdtype(sem.dtype, np.integer) and np.issubdtype(inst.dtype, np.integer)):
                 raise StitchError(f"scan {scan}: labels must be integers, got {sem.dtype} and {inst.dtype}")
-            if sem.size and (int(sem.min()) < 0 or int(sem.max()) >= NUM_CHALLENGE_CLASSES):
+            if sem.size and (int(sem.min()) < 0 or int(sem.max()) >= self.label_space.num_classes):
                 raise StitchError(
-                    f"scan {scan}: semantic classes must lie in 0..{NUM_CHALLENGE_CLASSES - 1}, "
+                    f"scan {scan}: semantic classes must lie in 0..{self.label_space.num_classes - 1}, "
                     f"got {int(sem.min())}..{int(sem.max())}"
                 )
             if inst.size and int(inst.min()) < 0:
@@ -265,9 +270,10 @@ class TrackStitcher:
         return scan_indices, semantics, instances
 
 
-def _index_local_instances(semantic: np.ndarray, instance: np.ndarray, current: int) -> tuple[np.ndarray, np.ndarray]:
+def _index_local_instances(semantic: np.ndarray, instance: np.ndarray, current: int,
+                           last_thing: int) -> tuple[np.ndarray, np.ndarray]:
     """Local thing instances renumbered 0..M-1 by first appearance: (per point index or -1, (M,) class)."""
-    is_thing = (semantic >= _FIRST_THING) & (semantic <= _LAST_THING) & (instance > 0)
+    is_thing = (semantic >= _FIRST_THING) & (semantic <= last_thing) & (instance > 0)
     where = np.flatnonzero(is_thing)
     ids, first, inverse = np.unique(instance[where], return_index=True, return_inverse=True)
     rank = np.empty(ids.shape[0], dtype=np.int64)
@@ -298,23 +304,23 @@ def _lost_tracks(matched: np.ndarray, previous_tracks: dict[int, np.ndarray]) ->
 
 
 def _carry_lost_tracks(stored: np.ndarray, previous: np.ndarray, previous_tracks: np.ndarray,
-                       lost_labels: np.ndarray) -> None:
+                       lost_labels: np.ndarray, last_thing: int) -> None:
     """Puts the lost tracks' labels of `previous` (whose thing track labels are `previous_tracks`) back into
     `stored` (the same scan's labelling by the newer triplet) where the newer triplet gave the point no track,
     so that the next triplet, which still holds this scan, can continue them. Only the stored copy changes:
     the scan's output was written before."""
-    carry = np.isin(previous_tracks, lost_labels) & (_thing_track_labels(stored) == 0)
+    carry = np.isin(previous_tracks, lost_labels) & (_thing_track_labels(stored, last_thing) == 0)
     stored[carry] = previous[carry]
 
 
-def has_track(label: np.ndarray) -> np.ndarray:
+def has_track(label: np.ndarray, last_thing: int) -> np.ndarray:
     """Per point of a global panoptic labelling (class * 1000 + id): does it belong to a thing track? (Not
-    stuff, void or a thing class without id.)"""
+    stuff, void or a thing class without id.) last_thing: the label space's (things are 1..last_thing)."""
     label = label.astype(np.int64)
     cls = label // LABEL_DIVISOR
-    return (cls >= _FIRST_THING) & (cls <= _LAST_THING) & (label % LABEL_DIVISOR > 0)
+    return (cls >= _FIRST_THING) & (cls <= last_thing) & (label % LABEL_DIVISOR > 0)
 
 
-def _thing_track_labels(label: np.ndarray) -> np.ndarray:
+def _thing_track_labels(label: np.ndarray, last_thing: int) -> np.ndarray:
     """Global labels as int64, 0 where a point belongs to no thing track."""
-    return np.where(has_track(label), label.astype(np.int64), 0)
+    return np.where(has_track(label, last_thing), label.astype(np.int64), 0)

@@ -15,6 +15,7 @@ from lptpipe.inference.oracle import OracleBackend, oracle_panoptic, oracle_rng
 from lptpipe.inference.params import InferParams
 from lptpipe.panoptic_image import compact_instances
 from lptpipe.pipeline.params import load_stage_defaults
+from lptpipe.taxonomy import load_taxonomy
 
 PARAMS = ProjectionParams.from_mapping(load_stage_defaults()["project"])
 NATIVE = (PARAMS.height, PARAMS.width)
@@ -31,7 +32,8 @@ def test_a_block_keeps_the_labelled_pixel_nearest_its_centre_and_what_vanishes_i
     pixel_point = np.array([[0, -1, 2, 3], [-1, 1, -1, -1]], dtype=np.int32)
     assert oracle_panoptic(pixel_point, gt, oracle_rng(0, "s", 0)).num_instances == 2
     backend = OracleBackend(seed=0, input_size=(1, 2))
-    (out,) = backend.infer([TripletInput("s", 0, np.zeros((5, 2, 4), np.float32), pixel_point, gt)])
+    ground_truth = load_taxonomy().ground_truth(gt)
+    (out,) = backend.infer([TripletInput("s", 0, np.zeros((5, 2, 4), np.float32), pixel_point, ground_truth)])
     out.validate()
     np.testing.assert_array_equal(out.semantic, [[4, 0, 11, 11], [0, 4, 0, 0]])
     np.testing.assert_array_equal(out.instance, [[1, 0, 0, 0], [0, 1, 0, 0]])
@@ -49,7 +51,7 @@ def triplet(mini_reader) -> TripletInput:
         members.append(MemberScan(cloud.points, cloud.valid, scan.sensor_to_ego, scan.ego_to_global))
     merged = merge_scans(members)
     projection = project_points(np.concatenate((merged.xyz, merged.intensity[:, None]), axis=1), merged.valid, PARAMS)
-    gt = np.concatenate([scan.load_panoptic() for scan in scans])
+    gt = np.concatenate([scan.load_ground_truth() for scan in scans])
     return TripletInput("scene-0103", 3, projection.image, projection.pixel_point, gt)
 
 

@@ -483,13 +483,14 @@ def test_vote_labels_by_hand():
     # Both later views agree: the track wins over a track (0) or a thing without id (4), never over stuff
     # (1, 7). Void takes the first later track (2: the nearer view's; 3: the farther one's, as the nearer
     # one is stuff). One later view against the own: the own stays (5, 6, 8).
-    np.testing.assert_array_equal(vote_labels(own, [a, b]), [4003, 11000, 4001, 4002, 4005, 7002, 4001, 11000, 4001])
+    np.testing.assert_array_equal(vote_labels(own, [a, b], 10),
+                                  [4003, 11000, 4001, 4002, 4005, 7002, 4001, 11000, 4001])
     # With one later view there is no vote, only the void fill; with none the own labels pass.
-    np.testing.assert_array_equal(vote_labels(own, [a]), [4001, 11000, 4001, 0, 4000, 7002, 4001, 11000, 4001])
-    np.testing.assert_array_equal(vote_labels(own, []), own)
-    assert vote_labels(own, [a, b]).dtype == np.uint16
+    np.testing.assert_array_equal(vote_labels(own, [a], 10), [4001, 11000, 4001, 0, 4000, 7002, 4001, 11000, 4001])
+    np.testing.assert_array_equal(vote_labels(own, [], 10), own)
+    assert vote_labels(own, [a, b], 10).dtype == np.uint16
     with pytest.raises(ValueError, match="holds 2 points where the scan has 9"):
-        vote_labels(own, [a, b[:2]])
+        vote_labels(own, [a, b[:2]], 10)
 
 
 def test_vote_gives_a_missed_triplet_its_scan_from_the_later_ones():
@@ -535,7 +536,7 @@ def test_vote_recovers_dropped_points_with_their_own_ids(seed):
         count = 0
         for (sem, trk), label in zip(scans, labels, strict=True):
             things = trk > 0
-            tracked = has_track(label)
+            tracked = has_track(label, 10)
             assert not tracked[~things].any()  # nothing is voted onto stuff or void
             count += int(np.count_nonzero(things & ~tracked))
             both = things & tracked
