@@ -185,3 +185,26 @@ def mini_val_pool_run(mini_root: Path, tmp_path_factory: pytest.TempPathFactory)
                        "--backend", "oracle", "--jobs", 2, "--quiet")
     assert code == 0, output
     return stage_file_digests(work), submission_digests(work, "mini_val", work.parent / "submission")
+
+
+@pytest.fixture(scope="session")
+def kitti_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A synthetic SemanticKITTI root: the valid sequence 08 as `lptpipe synth --format kitti` makes it by default
+    (40 scans at 10 Hz), and test sequence 11 (5 scans, no labels)."""
+    from lptpipe.data.synth.kitti import make_kitti_dataset
+
+    root = tmp_path_factory.mktemp("kitti") / "semantic-kitti"
+    make_kitti_dataset(root, seed=0, sequences=["08"])
+    tests = make_kitti_dataset(root.parent / "test-part", seed=0, sequences=["11"], keyframes=5)
+    (tests / "sequences" / "11").rename(root / "sequences" / "11")
+    return root
+
+
+@pytest.fixture(scope="session")
+def kitti_oracle_work(kitti_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished oracle run of the valid split of kitti_root, shared: tests that change it work on a copy."""
+    work = tmp_path_factory.mktemp("kitti-oracle") / "work"
+    code, output = cli("run", "--data", kitti_root, "--split", "valid", "--work", work, "--backend", "oracle",
+                       "--quiet")
+    assert code == 0, output
+    return work

@@ -2,26 +2,39 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from lptpipe.data.dataset import FORMAT_HELP, DatasetFormat
 from lptpipe.data.tables import ALLOW_SYMLINKS_HELP
 from lptpipe.errors import ConfigError, LptpipeError
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
-_DATA_HELP = "With --results: nuScenes dataset root (holds <version>/ tables and panoptic/<version>/ ground truth)."
-_VERSION_HELP = "With --results: dataset version, v1.0-trainval or v1.0-mini (v1.0-test has no ground truth)."
-_SPLIT_HELP = "Official split to score: val, mini_val, train, ... Every keyframe of every scene is scored."
-_RESULTS_HELP = "Results folder: panoptic/<split>/<token>_panoptic.npz and <split>/submission.json."
+_DATA_HELP = ("With --results: the dataset root, nuScenes (holds <version>/ tables and panoptic/<version>/ ground "
+              "truth) or SemanticKITTI (holds sequences/NN/labels/).")
+_VERSION_HELP = ("With --results on nuScenes: dataset version, v1.0-trainval or v1.0-mini (v1.0-test has no "
+                 "ground truth).")
+_SPLIT_HELP = ("Official split to score: nuScenes val, mini_val, train, ... (default val); SemanticKITTI valid "
+               "or train (default valid). Every keyframe of every scene is scored.")
+_RESULTS_HELP = ("Results folder: nuScenes panoptic/<split>/<token>_panoptic.npz and <split>/submission.json; "
+                 "SemanticKITTI sequences/NN/predictions/NNNNNN.label.")
 _TASK_HELP = ("tracking or segmentation. The task scored is the one submission.json names, as in the devkit "
               "and on the server; give --task to insist on one: a submission.json naming another is then an error.")
-_MIN_POINTS_HELP = ("Instances with fewer points are no FP/FN in PQ (and need more than this many for LSTQ and TQ). "
-                    "15, the devkit's default and the challenge's value.")
+_MIN_POINTS_HELP = ("nuScenes: instances with fewer points are no FP/FN in PQ (and need more than this many for LSTQ "
+                    "and TQ); default 15, the devkit's and the challenge's value. SemanticKITTI: a ground-truth tube's "
+                    "points count in a scan where it has more than this many there; default 50, the benchmark's.")
 _OUT_HELP = ("Where to write the metrics JSON (the devkit's <task>-result.json structure). "
              "Default with --work: <work>/metrics-<split>-<task>.json.")
 _WORK_HELP = "A pipeline work dir (lptpipe run): score its finished labels directly, without a submission."
+
+
+if TYPE_CHECKING:
+    from lptpipe.data.kitti_dataset import KittiDataset
+    from lptpipe.evaluation.kitti_scores import SequenceLabels
+    from lptpipe.pipeline.run_config import RunSettings
 
 
 class InvalidSubmissionError(LptpipeError):
@@ -45,9 +58,10 @@ def eval_command(
     work: Annotated[Path | None, typer.Option("--work", help=_WORK_HELP)] = None,
     data: Annotated[Path | None, typer.Option("--data", help=_DATA_HELP)] = None,
     version: Annotated[str | None, typer.Option("--version", help=_VERSION_HELP)] = None,
-    split: Annotated[str, typer.Option("--split", help=_SPLIT_HELP)] = "val",
+    dataset_format: Annotated[DatasetFormat | None, typer.Option("--format", help=FORMAT_HELP)] = None,
+    split: Annotated[str | None, typer.Option("--split", help=_SPLIT_HELP)] = None,
     task: Annotated[str | None, typer.Option("--task", help=_TASK_HELP)] = None,
-    min_inst_points: Annotated[int, typer.Option("--min-inst-points", min=0, help=_MIN_POINTS_HELP)] = 15,
+    min_inst_points: Annotated[int | None, typer.Option("--min-inst-points", min=0, help=_MIN_POINTS_HELP)] = None,
     out: Annotated[Path | None, typer.Option("--out", help=_OUT_HELP)] = None,
     progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help=PROGRESS_HELP)] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help=QUIET_HELP)] = False,
@@ -70,6 +84,9 @@ def eval_command(
     per-class table in percent. For tracking it also prints and writes (<out stem>.tq-by-class.json)
     what the devkit does not: TQ per thing class with its tracks, the share of their frames matched, and
     the TQ those matches would give if perfectly associated, which tells detection losses from tracking ones.
+
+    On SemanticKITTI (a --work of a KITTI run, or --results with a KITTI --data) it computes the 4D panoptic
+    benchmark's metrics instead: LSTQ, S_assoc, S_cls and the IoU and association per class.
     """
     import json
 
@@ -85,8 +102,18 @@ def eval_command(
     if (results is None) == (work is None):
         raise ConfigError("give either --results (a submission folder) or --work (a pipeline work dir)")
     if results is not None:
+        from lptpipe.data.dataset import detect_format
+
+        if data is not None and (dataset_format or detect_format(data)) == DatasetFormat.kitti:
+            if out is None:
+                raise ConfigError("--results needs --data and --out")
+            eval_kitti_results(results, data, split, min_inst_points, out, allow_symlinks_outside,
+                               show_bars(progress, quiet))
+            return
         if data is None or version is None or out is None:
             raise ConfigError("--results needs --data, --version and --out")
+        split = split or "val"
+        min_inst_points = 15 if min_inst_points is None else min_inst_points
         reader = NuScenesReader(data, version, allow_symlinks_outside=allow_symlinks_outside)
         problems = validate_submission(results, reader, split, task=task)
         if problems:
@@ -108,6 +135,11 @@ def eval_command(
             raise ConfigError(f"--work scores the dataset as its run read it, and the run of {work} did not allow "
                               f"symbolic links out of the dataset root: rerun `lptpipe run --work {work} ... "
                               f"--allow-symlinks-outside` to record it (what is current is not rerun)")
+        if settings.dataset_format == DatasetFormat.kitti:
+            eval_kitti_work(work, settings, split, min_inst_points, out, show_bars(progress, quiet))
+            return
+        split = split or "val"
+        min_inst_points = 15 if min_inst_points is None else min_inst_points
         reader = settings.reader()
         version = settings.version
         scenes = reader.whole_split_scene_names(split)
@@ -137,6 +169,70 @@ def eval_command(
         typer.echo("")
         typer.echo(render_tq_table(by_class))
         typer.echo(f"TQ breakdown written to {breakdown}")
+
+
+def eval_kitti_work(work: Path, settings: RunSettings, split: str | None, min_points: int | None, out: Path | None,
+                    progress: bool) -> None:
+    """`lptpipe eval --work` of a SemanticKITTI run: the finished labels of the split's sequences, scored."""
+    from lptpipe.workdir import IncompleteRunError, describe_unfinished, kitti_labels, unfinished_scenes
+
+    split = split or "valid"
+    reader = settings.reader()
+    sequences = reader.whole_split_scene_names(split)
+    not_run = [s for s in sequences if s not in settings.scenes]
+    if not_run:
+        raise ConfigError(f"{work}: {len(not_run)} sequence(s) of {split} were never run here: {', '.join(not_run)}")
+    out = out if out is not None else Path(work) / f"metrics-{split}-4dpanoptic.json"
+    check_output_paths(out, "4dpanoptic")
+    unfinished = unfinished_scenes(work, sequences, settings)
+    if unfinished:
+        raise IncompleteRunError(describe_unfinished(work, unfinished, f"the {len(sequences)} scored"))
+    _score_kitti(reader, sequences, kitti_labels(work, reader), split, min_points, out, str(work), progress)
+
+
+def eval_kitti_results(results: Path, data: Path, split: str | None, min_points: int | None, out: Path,
+                       allow_symlinks_outside: bool, progress: bool) -> None:
+    """`lptpipe eval --results` of a SemanticKITTI submission folder: validated whole, then scored."""
+    from lptpipe.data.kitti_dataset import KittiDataset
+    from lptpipe.evaluation.kitti_scores import submission_labels
+    from lptpipe.submission.kitti import validate_kitti_submission
+
+    split = split or "valid"
+    reader = KittiDataset(data, allow_symlinks_outside=allow_symlinks_outside)
+    sequences = reader.whole_split_scene_names(split)
+    problems = validate_kitti_submission(results, reader.reader, sequences, reader.label_map)
+    if problems:
+        raise InvalidSubmissionError(results, problems)
+    check_output_paths(out, "4dpanoptic")
+    _score_kitti(reader, sequences, submission_labels(results, reader), split, min_points, out, str(results),
+                 progress)
+
+
+def _score_kitti(reader: KittiDataset, sequences: list[str], labels: SequenceLabels, split: str,
+                 min_points: int | None, out: Path, source: str, progress: bool) -> None:
+    import sys
+
+    from tqdm import tqdm
+
+    from lptpipe.evaluation.kitti_scores import metrics_json, render_kitti_table, score_sequences
+
+    min_points = 50 if min_points is None else min_points
+    scans = sum(len(reader.sequence(name)) for name in sequences)
+    bar = tqdm(total=scans, desc=f"eval {split}", unit="scan", file=sys.stderr, leave=False, dynamic_ncols=True,
+               disable=not progress)
+
+    def counted(frames: Iterable) -> Iterator:
+        for frame in frames:
+            yield frame
+            bar.update()
+
+    with bar:
+        result = score_sequences(reader, sequences, labels, min_points=min_points, progress=counted)
+    metrics = metrics_json(result, reader, sequences, min_points)
+    write_json(out, metrics)
+    typer.echo(render_kitti_table(metrics, title=f"SemanticKITTI 4D panoptic, {split} ({', '.join(sequences)}), "
+                                                 f"min_inst_points {min_points}: {source}"))
+    typer.echo(f"metrics written to {out}")
 
 
 def tq_breakdown_path(metrics_json: Path) -> Path:

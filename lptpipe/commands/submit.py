@@ -4,19 +4,25 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from lptpipe.data.dataset import DatasetFormat
 from lptpipe.errors import ConfigError
 from lptpipe.paths import check_not_precious
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
+if TYPE_CHECKING:
+    from lptpipe.pipeline.run_config import RunSettings
+
 
 def submit(
     work: Annotated[Path, typer.Option("--work", help="Work dir of a finished `lptpipe run`.")],
-    split: Annotated[str, typer.Option("--split", help="Official split to submit (test, val, mini_val, ...).")],
-    out: Annotated[Path, typer.Option("--out", help="Results folder to write (panoptic/<split>/, <split>/).")],
+    split: Annotated[str, typer.Option("--split", help="Official split to submit (nuScenes test, val, mini_val, ...; "
+                                       "SemanticKITTI test, valid).")],
+    out: Annotated[Path, typer.Option("--out", help="Results folder to write (nuScenes: panoptic/<split>/, <split>/; "
+                                      "SemanticKITTI: sequences/NN/predictions/).")],
     task: Annotated[str, typer.Option("--task", help="tracking or segmentation.")] = "tracking",
     meta: Annotated[
         list[str] | None,
@@ -45,6 +51,10 @@ def submit(
     earlier one in <out> whole, so the folder holds exactly one run; if anything fails, <out> is left as it was.
     A run whose labels read later scans (stitch.later_view_vote) is refused unless --allow-future-data:
     the challenge forbids future data in both of its lidar tracks.
+
+    For a SemanticKITTI run it writes the 4D panoptic benchmark's layout instead, <out>/sequences/NN/predictions/
+    NNNNNN.label (raw ids through the label map, instance ids unique over each sequence), validated aside and
+    moved in place sequence by sequence; --task and --meta do not apply.
     """
     import sys
 
@@ -77,6 +87,11 @@ def submit(
     settings = load_settings(work)
     check_not_precious(out, "--out", dataset_root=Path(settings.dataroot), work_dir=work,
                        effect="a submission replaces its split's folders there whole")
+    if settings.dataset_format == DatasetFormat.kitti:
+        if meta:
+            raise ConfigError("--meta sets nuScenes' submission.json flags; a SemanticKITTI submission has none")
+        submit_kitti(work, settings, split, out, allow_future_data)
+        return
     reader = settings.reader()
     scenes = reader.whole_split_scene_names(split)
     not_run = [s for s in scenes if s not in settings.scenes]
@@ -109,3 +124,36 @@ def submit(
         typer.echo(f"nothing was written: {out} is as it was", err=True)
         raise typer.Exit(1)
     typer.echo(f"submission written and valid: {written.files} keyframes of {len(scenes)} scenes in {out} ({task})")
+
+
+def submit_kitti(work: Path, settings: RunSettings, split: str, out: Path, allow_future_data: bool) -> None:
+    """`lptpipe submit` of a SemanticKITTI run: every sequence of the split, finished, written and validated."""
+    from lptpipe.submission.kitti import install_kitti_submission
+    from lptpipe.submission.report import render_problems
+    from lptpipe.workdir import (
+        IncompleteRunError,
+        describe_unfinished,
+        future_data_problem,
+        kitti_labels,
+        unfinished_scenes,
+    )
+
+    reader = settings.reader()
+    sequences = reader.whole_split_scene_names(split)
+    not_run = [s for s in sequences if s not in settings.scenes]
+    if not_run:
+        raise ConfigError(f"{work}: {len(not_run)} sequence(s) of {split} were never run here: {', '.join(not_run)}; "
+                          f"run them with `lptpipe run --work {work} --split {split} ...`")
+    unfinished = unfinished_scenes(work, sequences, settings)
+    if unfinished:
+        raise IncompleteRunError(describe_unfinished(work, unfinished, split))
+    future = future_data_problem(work, sequences)
+    if future and not allow_future_data:
+        raise ConfigError(future + ", or pass --allow-future-data for offline use")
+    files, problems = install_kitti_submission(kitti_labels(work, reader), reader.reader, sequences, out,
+                                               reader.label_map)
+    if problems:
+        typer.echo(render_problems(problems, out, split), err=True)
+        typer.echo(f"nothing was written: {out} is as it was", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"submission written and valid: {files} scans of {len(sequences)} sequence(s) in {out}")

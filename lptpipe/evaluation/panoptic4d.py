@@ -53,6 +53,8 @@ class Panoptic4DResult:
     assoc: tuple[float, ...]  # per thing class, aligned with thing_classes
     tubes_kept: int
     tubes_dropped: int
+    present: tuple[bool, ...] = ()  # learning classes 1..19: with ground truth or prediction (averaged in S_cls)
+    tubes: tuple[int, ...] = ()     # per thing class, aligned with thing_classes: its tubes kept
 
 
 def _sum_by_key(columns: tuple[np.ndarray, ...], weights: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
@@ -226,4 +228,7 @@ class Panoptic4D:
             assoc=tuple(float(v) for v in per_thing),
             tubes_kept=kept,
             tubes_dropped=dropped,
+            present=tuple(bool(v) for v in self.confusion[1:].sum(axis=1) + self.confusion[:, 1:].sum(axis=0)
+                          - self.confusion.diagonal()[1:] > 0),
+            tubes=tuple(int(n) for n in n_tubes[things]),
         )

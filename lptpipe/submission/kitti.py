@@ -22,13 +22,15 @@ Problems of one kind are capped (max_per_kind), with one more saying how many we
 
 from __future__ import annotations
 
+import dataclasses
 import os
-from collections.abc import Iterable, Sequence
+import shutil
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from lptpipe.atomic import atomic_write_bytes
+from lptpipe.atomic import WriteError, atomic_write_bytes, is_write_refused
 from lptpipe.data.kitti import (
     LABEL_BYTES,
     LABEL_SUFFIX,
@@ -39,6 +41,8 @@ from lptpipe.data.kitti import (
     scan_point_count,
 )
 from lptpipe.errors import DatasetError
+from lptpipe.locks import FolderItselfLock
+from lptpipe.paths import check_folder_target
 from lptpipe.submission.layout import is_leftover_temporary, temporary_path
 from lptpipe.submission.validator import Problem
 from lptpipe.submission.writer import SubmissionError
@@ -326,3 +330,54 @@ def _raw_id_message(bad: np.ndarray, label_map: LabelMap) -> str:
     more = f", and {ids.size - _IDS_SHOWN} more ids" if ids.size > _IDS_SHOWN else ""
     return (f"{bad.size} points have raw semantic ids that learning_map_inv does not write: {', '.join(parts)}{more}; "
             f"a submission holds learning_map_inv's raw ids only ({label_map.source})")
+
+
+# --------------------------------------------------------------------------------------------
+# Putting it in place
+
+_STAGING_PREFIX = ".lptpipe-submit-kitti-"
+
+
+def install_kitti_submission(
+    labels: Callable[[str], Iterable[tuple[int, np.ndarray, np.ndarray]]],
+    reader: KittiReader,
+    sequences: Sequence[str],
+    results_dir: Path,
+    label_map: LabelMap,
+) -> tuple[int, list[Problem]]:
+    """Write the predictions of `sequences` under results_dir/sequences/NN/predictions/, validated: labels(name)
+    gives a sequence's scans as write_kitti_predictions takes them. Everything is written and validated in a staging
+    folder inside results_dir first; only a valid submission replaces those sequences' earlier predictions, each
+    folder whole, and a failure on the way leaves results_dir as it was. Returns (files written, problems with
+    results_dir's paths: empty when installed). A second submit into the same folder meanwhile is refused."""
+    results_dir = Path(results_dir)
+    check_folder_target(results_dir, "--out")
+    results_dir.mkdir(parents=True, exist_ok=True)
+    lock = FolderItselfLock(results_dir, "another `lptpipe submit`")
+    lock.acquire()
+    staging = results_dir / f"{_STAGING_PREFIX}{os.getpid()}"
+    try:
+        for leftover in results_dir.glob(f"{_STAGING_PREFIX}*"):  # a submit that was killed: never installed
+            shutil.rmtree(leftover, ignore_errors=True)
+        files = 0
+        for name in sequences:
+            files += len(write_kitti_predictions(staging, reader, name, labels(name), label_map))
+        problems = validate_kitti_submission(staging, reader, sequences, label_map)
+        if problems:
+            return files, [dataclasses.replace(p, path=results_dir / p.path.relative_to(staging))
+                           if p.path.is_relative_to(staging) else p for p in problems]
+        for name in sequences:
+            target = predictions_dir(results_dir, name)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            old = staging / f"old-{name}"
+            if target.exists():
+                target.rename(old)
+            predictions_dir(staging, name).rename(target)
+        return files, []
+    except OSError as e:
+        if isinstance(e, WriteError) or is_write_refused(e):
+            raise WriteError(results_dir, e) from e
+        raise
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+        lock.release()
