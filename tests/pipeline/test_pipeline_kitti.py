@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import cli, stage_file_digests
 
 from lptpipe.data.kitti_dataset import KittiDataset
 from lptpipe.evaluation.kitti_scores import score_sequences
 from lptpipe.label_space import split_ground_truth
 from lptpipe.pipeline.manifest import SceneManifest
-from tests.conftest import cli, stage_file_digests
 
 
 def _truth(dataset: KittiDataset):
