@@ -75,6 +75,14 @@ def semantic_kitti_label_space() -> LabelSpace:
     return label_space_of_label_map(load_label_map())
 
 
+def label_space_named(name: str) -> LabelSpace:
+    """A label space by the name a model config or a work dir records; ConfigError for another."""
+    spaces = {"nuscenes": nuscenes_label_space, "semantic-kitti": semantic_kitti_label_space}
+    if name not in spaces:
+        raise ConfigError(f"unknown label space {name!r}; known: {', '.join(spaces)}")
+    return spaces[name]()
+
+
 def label_space_of_label_map(label_map: LabelMap) -> LabelSpace:
     """The label space of a SemanticKITTI label map; ConfigError unless its things are the first learning classes."""
     things = tuple(label_map.thing_classes)

@@ -45,8 +45,8 @@ def make_backend(params: InferParams, resources: PipelineResources) -> Inference
         return OracleBackend(seed=params.seed, input_size=params.oracle_input_size, label_space=resources.label_space)
     from lptpipe.inference.model_backend import ModelBackend, check_label_space, resolve_checkpoint
 
-    if resources.dataset_format != DatasetFormat.nuscenes:  # the nuScenes label space needs no dataset opened
-        check_label_space(resources.label_space, resources.reader.location)
+    if resources.dataset_format != DatasetFormat.nuscenes:  # nuScenes' networks are the only ones without the field
+        check_label_space(resources.checkpoint, resources.label_space, resources.reader.location)
     checkpoint = resolve_checkpoint(resources.checkpoint)
     stat = checkpoint.stat()
     fusion = params.fusion_overrides()

@@ -130,7 +130,7 @@ def run(
             f"on {split or 'these scenes'}; use --backend model"
         )
     if params["infer"]["backend"] == "model":
-        check_label_space(reader.label_space, reader.location)
+        check_label_space(settings.checkpoint, reader.label_space, reader.location)
     check_checkpoint_option(checkpoint, params)
     digests = DigestCache()  # the raw inputs are hashed once, for the --only check and the run
     if only_stage is not None:

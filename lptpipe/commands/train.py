@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from lptpipe.data.dataset import FORMAT_HELP, DatasetFormat
 from lptpipe.errors import ConfigError
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 from lptpipe.training.distributed import DEFAULT_TIMEOUT_S
@@ -29,19 +30,22 @@ def train(
     data: Annotated[
         Path | None,
         typer.Option(
-            "--data", help="nuScenes dataset root (holds samples/, panoptic/, v1.0-*/). Required for a new run."
+            "--data", help="Dataset root: nuScenes (holds samples/, panoptic/, v1.0-*/) or SemanticKITTI (holds "
+            "sequences/). Required for a new run."
         ),
     ] = None,
     version: Annotated[
         str | None,
-        typer.Option("--version", help="Table version, e.g. v1.0-trainval or v1.0-mini. Required for a new run."),
+        typer.Option("--version", help="nuScenes table version, e.g. v1.0-trainval or v1.0-mini. Required for a new "
+                     "nuScenes run; a SemanticKITTI root has none."),
     ] = None,
+    dataset_format: Annotated[DatasetFormat | None, typer.Option("--format", help=FORMAT_HELP)] = None,
     split: Annotated[
         str | None,
         typer.Option(
             "--split",
-            help="Official split to train on, every keyframe of every scene (train, val, mini_train, ...; "
-            "not test, which has no ground truth). Default: train.",
+            help="Official split to train on, every keyframe of every scene (nuScenes train, val, mini_train, ...; "
+            "SemanticKITTI train, valid; not test, which has no ground truth). Default: train.",
         ),
     ] = None,
     config: Annotated[
@@ -260,7 +264,8 @@ def amp_overrides(amp: str | None, device: str) -> list[str]:
 
 # The options a rank started by --nproc takes as they were given (name in train()'s signature -> its flag).
 _RANK_OPTIONS = {
-    "out": "--out", "data": "--data", "version": "--version", "split": "--split", "config": "--config",
+    "out": "--out", "data": "--data", "version": "--version", "dataset_format": "--format", "split": "--split",
+    "config": "--config",
     "iters": "--iters", "batch_size": "--batch-size", "lr": "--lr", "device": "--device", "seed": "--seed",
     "workers": "--workers", "amp": "--amp", "threads": "--threads", "checkpoint_every": "--checkpoint-every",
     "init_imagenet": "--init-imagenet", "init_from": "--init-from", "accumulate": "--accumulate",
@@ -309,6 +314,7 @@ def single_run_options(given: dict, progress: bool) -> TrainOptions:
 
     return TrainOptions(
         out=given["out"], data=given["data"], version=given["version"], split=given["split"], config=given["config"],
+        dataset_format=str(given["dataset_format"]) if given["dataset_format"] is not None else None,
         iters=given["iters"], batch_size=given["batch_size"], lr=given["lr"], device=given["device"],
         resume=given["resume"], seed=given["seed"], workers=given["workers"], threads=given["threads"],
         checkpoint_every=given["checkpoint_every"], accumulate=given["accumulate"],

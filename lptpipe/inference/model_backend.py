@@ -25,8 +25,8 @@ import lptpipe
 from lptpipe.device import parse_torch_device, usable_device
 from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
-from lptpipe.label_space import LabelSpace, nuscenes_label_space
-from lptpipe.model.checkpoint import check_checkpoint, load_checkpoint, read_checkpoint_metadata
+from lptpipe.label_space import LabelSpace
+from lptpipe.model.checkpoint import check_checkpoint, load_checkpoint, read_checkpoint_config, read_checkpoint_metadata
 from lptpipe.model.efficientlpt import EfficientLPT, PanopticPrediction
 from lptpipe.model.flip_inference import flip_range_image
 from lptpipe.model.mask_redraw import input_ranges
@@ -107,14 +107,18 @@ def check_checkpoint_fits(path: str | Path | None, params: Mapping[str, Mapping[
     return checkpoint
 
 
-def check_label_space(label_space: LabelSpace, location: str | Path) -> None:
-    """ConfigError unless the networks lptpipe builds label this label space: they label nuScenes' 16 challenge
-    classes (lptpipe.model.efficientlpt), so a dataset in another label space runs with the oracle only."""
-    if label_space.name != nuscenes_label_space().name:
+def check_label_space(checkpoint: str | Path | None, label_space: LabelSpace, location: str | Path) -> None:
+    """ConfigError unless the network of `checkpoint` (None: the shipped one) labels the dataset's label space: a
+    nuScenes network run on SemanticKITTI would write its class ids as KITTI's."""
+    path = resolve_checkpoint(checkpoint)
+    config, _ = read_checkpoint_config(path)
+    if config.label_space != label_space.name:
+        shipped = " (the shipped model)" if checkpoint is None else ""
         raise ConfigError(
             f"{location}: its labels are in the {label_space.name} label space ({label_space.num_classes - 1} "
-            f"classes), and the model backend's networks label nuScenes' 16 challenge classes; run it with "
-            f"--backend oracle"
+            f"classes), and the network of {path}{shipped} labels the {config.label_space} classes; give "
+            f"--checkpoint of a network trained on this dataset (lptpipe train --data ... --config "
+            f"efficientlpt-lite-kitti for SemanticKITTI), or run with --backend oracle"
         )
 
 

@@ -21,6 +21,9 @@ from lptpipe.config_files import config_dir, load_toml
 from lptpipe.errors import ConfigError
 
 MODELS_FOLDER = "models"
+# The label spaces a network can be built for (lptpipe/label_space.py), and the one a config without the field has.
+LABEL_SPACES = ("nuscenes", "semantic-kitti")
+DEFAULT_LABEL_SPACE = "nuscenes"
 FEATURE_STRIDES = (4, 8, 16, 32)  # the backbone's four feature levels; the anchors and RoI levels follow them
 PAPER_STAGE_STDS = ((0.1, 0.1, 0.2, 0.2), (0.05, 0.05, 0.1, 0.1), (0.033, 0.033, 0.067, 0.067))
 
@@ -223,13 +226,14 @@ _SECTIONS: dict[str, type] = {
 @dataclass(frozen=True)
 class ModelConfig:
     """Every size of the network. input_height x input_width is the network input: the native range image is
-    resized to it (lptpipe.model.preprocess). The 16 semantic classes and 10 thing classes are the challenge
-    taxonomy's and not configurable."""
+    resized to it (lptpipe.model.preprocess). label_space names the classes it labels (lptpipe/label_space.py):
+    nuScenes' 16 challenge classes (10 things) or SemanticKITTI's 19 learning classes (8 things)."""
 
     name: str
     input_height: int
     input_width: int
     fpn_channels: int = 256
+    label_space: str = DEFAULT_LABEL_SPACE
     backbone: BackboneConfig = BackboneConfig()
     semantic_head: SemanticHeadConfig = SemanticHeadConfig()
     anchors: AnchorConfig = AnchorConfig()
@@ -245,18 +249,27 @@ class ModelConfig:
         if self.input_height < 32 or self.input_width < 32:
             _fail("model", f"input size must be at least 32 x 32, got {self.input_height} x {self.input_width}")
         _positive("model", fpn_channels=self.fpn_channels)
+        if self.label_space not in LABEL_SPACES:
+            _fail("model", f"label_space must be one of {', '.join(LABEL_SPACES)}, got {self.label_space!r}")
 
     @property
     def input_size(self) -> tuple[int, int]:
         return (self.input_height, self.input_width)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON / TOML types (lists for tuples), sections as nested dicts."""
-        return _plain(dataclasses.asdict(self))
+        """Plain JSON / TOML types (lists for tuples), sections as nested dicts. label_space only where it is not
+        nuScenes': so the configs, checkpoints and training runs made before it existed read as they were."""
+        data = _plain(dataclasses.asdict(self))
+        if data["label_space"] == DEFAULT_LABEL_SPACE:
+            del data["label_space"]
+        return data
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ModelConfig:
-        """The inverse of to_dict. Every field must be present, none may be unknown; ConfigError otherwise."""
+        """The inverse of to_dict. Every field must be present but label_space (nuScenes' where absent), none may
+        be unknown; ConfigError otherwise."""
+        if isinstance(data, Mapping) and "label_space" not in data:
+            data = {**data, "label_space": DEFAULT_LABEL_SPACE}
         return _build(cls, data, "model")
 
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from lptpipe.label_space import label_space_named
 from lptpipe.model.anchor_utils import AnchorGenerator
 from lptpipe.model.box_coder import BoxCoder
 from lptpipe.model.config import ModelConfig
@@ -30,11 +31,6 @@ from lptpipe.model.rpn import RegionProposalNetwork, RPNHead
 from lptpipe.model.sampler import RandomSampler
 from lptpipe.model.semantic_loss import semantic_ohem_loss
 from lptpipe.model.targets import TrainingTarget
-from lptpipe.taxonomy import STUFF_CLASSES, THING_CLASSES
-
-NUM_THING_CLASSES = len(THING_CLASSES)
-NUM_STUFF_CLASSES = len(STUFF_CLASSES)
-NUM_SEMANTIC_CLASSES = NUM_THING_CLASSES + NUM_STUFF_CLASSES
 
 
 @dataclass
@@ -240,11 +236,14 @@ def build_efficientlpt(
 
     normalisation: its range mean / std (channel 0) let the PCM recover metres from the normalised range.
     generator: RNG of the RPN and cascade samplers (the global torch RNG when None).
+    The classes are those of config.label_space: a semantic channel per class but void, a box class per thing.
     """
+    space = label_space_named(config.label_space)
+    num_things, num_stuff = len(space.thing_classes), len(space.stuff_classes)
     dense = efficientlpt_dense(
         normalisation.range_mean,
         normalisation.range_std,
-        num_classes=NUM_SEMANTIC_CLASSES,
+        num_classes=num_things + num_stuff,
         width_multiplier=config.backbone.width_multiplier,
         depth_multiplier=config.backbone.depth_multiplier,
         fpn_channels=config.fpn_channels,
@@ -272,7 +271,7 @@ def build_efficientlpt(
     h = config.htc
     roi_heads = build_htc(
         in_channels=config.fpn_channels,
-        num_classes=NUM_THING_CLASSES,
+        num_classes=num_things,
         semantic_channels=dense.semantic_feature_channels if h.semantic_feedback else None,
         semantic_stride=config.anchors.strides[0],
         strides=config.anchors.strides,
@@ -295,8 +294,8 @@ def build_efficientlpt(
     )
     f = config.fusion
     fusion = PanopticFusion(
-        num_thing_classes=NUM_THING_CLASSES,
-        num_stuff_classes=NUM_STUFF_CLASSES,
+        num_thing_classes=num_things,
+        num_stuff_classes=num_stuff,
         score_thresh=f.score_thresh,
         overlap_thresh=f.overlap_thresh,
         min_stuff_area=f.min_stuff_area,

@@ -14,10 +14,8 @@ import numpy as np
 import torch
 from numba import njit
 
+from lptpipe.label_space import LabelSpace, nuscenes_label_space
 from lptpipe.model.semantic_loss import IGNORE_LABEL
-from lptpipe.taxonomy import STUFF_CLASSES, THING_CLASSES
-
-NUM_SEMANTIC_CLASSES = len(THING_CLASSES) + len(STUFF_CLASSES)
 
 
 @dataclass
@@ -50,11 +48,13 @@ class TrainingTarget:
         return {"boxes": self.boxes, "labels": self.labels, "masks": self.masks}
 
 
-def semantic_channels(semantic: np.ndarray) -> np.ndarray:
-    """(h, w) challenge ids 0..16 -> int64 channel ids 0..15, IGNORE_LABEL where the class is 0 (void)."""
+def semantic_channels(semantic: np.ndarray, label_space: LabelSpace | None = None) -> np.ndarray:
+    """(h, w) class ids 0..C-1 -> int64 channel ids 0..C-2, IGNORE_LABEL where the class is 0 (void). label_space:
+    default nuScenes' (challenge ids 0..16)."""
+    largest = (label_space if label_space is not None else nuscenes_label_space()).num_classes - 1
     semantic = np.asarray(semantic)
-    if semantic.size and (int(semantic.min()) < 0 or int(semantic.max()) > NUM_SEMANTIC_CLASSES):
-        raise ValueError(f"semantic labels must be challenge ids 0..{NUM_SEMANTIC_CLASSES}, "
+    if semantic.size and (int(semantic.min()) < 0 or int(semantic.max()) > largest):
+        raise ValueError(f"semantic labels must be class ids 0..{largest}, "
                          f"got {int(semantic.min())}..{int(semantic.max())}")
     channels = semantic.astype(np.int64) - 1
     channels[channels < 0] = IGNORE_LABEL
@@ -97,13 +97,15 @@ def _fill_runs(instance: np.ndarray, void: np.ndarray, max_gap: int) -> None:
             last = i
 
 
-def build_target(semantic: np.ndarray, instance: np.ndarray, *, mask_gap: int = 1) -> TrainingTarget:
+def build_target(semantic: np.ndarray, instance: np.ndarray, *, mask_gap: int = 1,
+                 label_space: LabelSpace | None = None) -> TrainingTarget:
     """Targets from a panoptic image at the network input size.
 
-    semantic: (h, w) challenge ids 0..16; instance: (h, w) local instance ids (0 = none), as
-    lptpipe.inference.oracle.oracle_panoptic gives them after lptpipe.model.preprocess.resize_labels. Ids need
-    not be compact (an instance may vanish in the resize); instances come out in ascending id order. Every pixel
-    of an instance must carry the same thing class; ValueError otherwise.
+    semantic: (h, w) class ids of label_space (default nuScenes': challenge ids 0..16); instance: (h, w) local
+    instance ids (0 = none), as lptpipe.inference.oracle.oracle_image gives them after
+    lptpipe.model.preprocess.resize_labels. Ids need not be compact (an instance may vanish in the resize);
+    instances come out in ascending id order. Every pixel of an instance must carry the same thing class;
+    ValueError otherwise.
     mask_gap: the instance masks also cover the void pixels that fill_mask_gaps(..., max_gap=mask_gap) gives them
     (0: none; the boxes stay the tight boxes of the labelled pixels, which contain those gaps; the semantic target
     keeps them ignored).
@@ -115,7 +117,8 @@ def build_target(semantic: np.ndarray, instance: np.ndarray, *, mask_gap: int = 
     if not np.issubdtype(instance.dtype, np.integer) or (instance.size and int(instance.min()) < 0):
         raise ValueError("instance ids must be non-negative integers")
     height, width = semantic.shape
-    channels = semantic_channels(semantic)
+    space = label_space if label_space is not None else nuscenes_label_space()
+    channels = semantic_channels(semantic, space)
 
     flat_instance = instance.reshape(-1).astype(np.int64)
     thing_pixels = np.flatnonzero(flat_instance > 0)
@@ -129,10 +132,10 @@ def build_target(semantic: np.ndarray, instance: np.ndarray, *, mask_gap: int = 
     mixed = np.flatnonzero(low != high)
     if mixed.size:
         raise ValueError(f"instance {int(ids[mixed[0]])} covers pixels of several classes")
-    not_thing = np.flatnonzero((low < THING_CLASSES[0]) | (low > THING_CLASSES[-1]))
+    not_thing = np.flatnonzero(~space.is_thing(low))
     if not_thing.size:
         raise ValueError(f"instance {int(ids[not_thing[0]])} has class {int(low[not_thing[0]])}, not a thing class "
-                         f"({THING_CLASSES[0]}..{THING_CLASSES[-1]})")
+                         f"(1..{space.last_thing})")
 
     rows, cols = np.divmod(thing_pixels, width)
     box = np.empty((count, 4), dtype=np.int64)
@@ -154,6 +157,6 @@ def build_target(semantic: np.ndarray, instance: np.ndarray, *, mask_gap: int = 
     return TrainingTarget(
         semantic=torch.from_numpy(channels),
         boxes=torch.from_numpy(box.astype(np.float32)),
-        labels=torch.from_numpy(low - THING_CLASSES[0]),
+        labels=torch.from_numpy(low - 1),
         masks=torch.from_numpy(masks.reshape(count, height, width)),
     )

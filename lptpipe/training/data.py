@@ -2,7 +2,7 @@
 
 A sample is the accumulated triplet t-2..t (fewer members at the start of a scene) built by
 lptpipe.training.sample.triplet_sample (the pipeline's merge_scans, project_points with the [project]
-parameters and oracle_panoptic), normalised and resized by prepare_image / resize_panoptic to the
+parameters and the oracle's rasterisation), normalised and resized by prepare_image / resize_panoptic to the
 network's input size, and turned into a TrainingTarget by build_target.
 
 The order is an endless stream of epochs; epoch e is a permutation of the samples drawn from
@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from lptpipe.data.nuscenes import NuScenesReader, Scene
+from lptpipe.data.dataset import Dataset, DatasetFormat
+from lptpipe.data.nuscenes import Scene
 from lptpipe.errors import DatasetError
 from lptpipe.geometry.projection import ProjectionParams
 from lptpipe.geometry.transforms import yaw_mirror_transform
@@ -40,15 +41,20 @@ class SampleKey:
     keyframe: int
 
 
-def split_samples(reader: NuScenesReader, split: str) -> list[SampleKey]:
-    """Every keyframe of every scene of `split` that the dataset holds, scenes in the devkit's order."""
-    where = reader.dataroot / reader.version
+def split_samples(reader: Dataset, split: str) -> list[SampleKey]:
+    """Every keyframe of every scene of `split` that the dataset holds, scenes in the split's order."""
+    where = reader.location
     if split in SPLITS_WITHOUT_GROUND_TRUTH:
-        raise DatasetError(where, f"split {split!r} has no panoptic ground truth; train on train, val or mini_train")
-    if not reader.has_panoptic:
-        raise DatasetError(where, "no panoptic labels (panoptic.json / panoptic/): training needs the ground truth")
+        others = "train or valid" if reader.format == DatasetFormat.kitti else "train, val or mini_train"
+        raise DatasetError(where, f"split {split!r} has no panoptic ground truth; train on {others}")
+    names = reader.split_scene_names(split)
+    lacking = [name for name in names if not reader.has_ground_truth(name)]
+    if lacking:
+        what = "labels/" if reader.format == DatasetFormat.kitti else "panoptic.json / panoptic/"
+        raise DatasetError(where, f"no panoptic labels ({what}) for {', '.join(lacking[:5])}: training needs the "
+                                  f"ground truth")
     keys = []
-    for name in reader.split_scene_names(split):
+    for name in names:
         keys += [SampleKey(name, t) for t in range(len(reader.scene(name).keyframes))]
     if not keys:
         raise DatasetError(where, f"split {split!r} has no keyframes")
@@ -164,7 +170,7 @@ class TripletDataset(torch.utils.data.Dataset):
 
     def __init__(
         self,
-        reader: NuScenesReader,
+        reader: Dataset,
         keys: Sequence[SampleKey],
         projection: ProjectionParams,
         num_scans: int,
@@ -198,7 +204,8 @@ class TripletDataset(torch.utils.data.Dataset):
         its points moved by the 4x4 `view` first where one is given."""
         key = self.keys[index]
         return triplet_sample(
-            self._scene(key.scene), key.keyframe, self.projection, num_scans=self.num_scans, view=view
+            self._scene(key.scene), key.keyframe, self.projection, num_scans=self.num_scans, view=view,
+            label_space=self.reader.label_space,
         )
 
     def native_image(self, index: int) -> np.ndarray:
@@ -216,7 +223,7 @@ class TripletDataset(torch.utils.data.Dataset):
         native, panoptic = self.triplet(index, view)
         image = prepare_image(native, self.normalisation, self.input_size)
         semantic, instance = resize_panoptic(panoptic, self.input_size)
-        target = build_target(semantic, instance, mask_gap=self.mask_gap)
+        target = build_target(semantic, instance, mask_gap=self.mask_gap, label_space=self.reader.label_space)
         if self.draw_seeds is not None and position is not None:
             target.draw_seed = draw_seed(self.draw_seeds, position)
         return image, target

@@ -17,10 +17,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lptpipe.config_files import load_config_file
+from lptpipe.data.dataset import DatasetFormat, detect_format, open_dataset, sensor_of
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.accumulate import check_num_scans
 from lptpipe.overrides import apply_overrides
+from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.training.config import TrainingConfig, load_training_config
 from lptpipe.training.distributed import DEFAULT_TIMEOUT_S, World, rank_device
 from lptpipe.training.loop import TrainingSetup, find_backbone, resolve_device
@@ -37,6 +38,7 @@ class TrainOptions:
     out: Path
     data: Path | None = None
     version: str | None = None
+    dataset_format: str | None = None  # lptpipe.data.dataset.DatasetFormat; None: told from the folders
     split: str | None = None
     config: str | None = None
     iters: int | None = None
@@ -56,8 +58,10 @@ class TrainOptions:
     dist_timeout: float = DEFAULT_TIMEOUT_S  # seconds a rank waits for the others (torchrun runs)
 
 
-def _pipeline_sections() -> dict[str, dict[str, Any]]:
-    stages = load_config_file("stages.toml")
+def _pipeline_sections(sensor: str) -> dict[str, dict[str, Any]]:
+    """The projection and accumulation the pipeline runs with on this sensor's scans (manifests/stages.toml with
+    manifests/sensors.toml)."""
+    stages = load_stage_defaults(sensor=sensor)
     return {"project": dict(stages["project"]), "accumulate": dict(stages["accumulate"])}
 
 
@@ -78,7 +82,6 @@ def resolve(
 ) -> tuple[TrainingSetup, bool]:
     """The run to do and whether it resumes; every user error is raised here, before any training. `world`: this
     process's rank among the training processes (torchrun's), one process where None."""
-    from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.geometry.projection import ProjectionParams
     from lptpipe.model.checkpoint import config_differences, read_checkpoint_config, weight_differences
     from lptpipe.model.config import ModelConfig, load_model_config
@@ -97,6 +100,9 @@ def resolve(
         check_log(out)  # a damaged log is refused before the run changes anything
         ident = saved["identity"]  # read_run checked that it holds every key read here
         data = Path(options.data) if options.data is not None else Path(ident["data"])
+        dataset_format = ident.get("format", DatasetFormat.nuscenes.value)  # recorded for KITTI runs only
+        if options.dataset_format is not None and options.dataset_format != dataset_format:
+            raise ConfigError(f"--format {options.dataset_format}: {out} trains on a {dataset_format} dataset")
         version = options.version or ident["version"]
         split = options.split or ident["split"]
         model_base = load_model_config(options.config) if options.config else _saved_model(out, ident)
@@ -114,14 +120,19 @@ def resolve(
             )
         if saved is None:
             check_fresh_out(out)
+        dataset_format = options.dataset_format
+        if dataset_format is None and options.data is not None:
+            dataset_format = detect_format(options.data).value
+        needs_version = dataset_format != DatasetFormat.kitti
         missing = [name for name, v in (("--data", options.data), ("--version", options.version),
-                                        ("--config", options.config)) if v is None]
+                                        ("--config", options.config)) if v is None and (needs_version or
+                                                                                       name != "--version")]
         if missing:
             raise ConfigError(f"a new training run needs {', '.join(missing)}")
-        data, version, split = Path(options.data), options.version, options.split or "train"
+        data, version, split = Path(options.data), options.version or "", options.split or "train"
         model_base = load_model_config(options.config)
         training_base = load_training_config(model_base.name)
-        sections = _pipeline_sections()
+        sections = _pipeline_sections(sensor_of(dataset_format))
         init_imagenet = options.init_imagenet
         init_from = None
         if options.init_from is not None:
@@ -160,7 +171,11 @@ def resolve(
     device = rank_device(options.device, world)
     resolve_device(device)
     training.micro_batch(world.world_size)  # the batch splits over the processes and micro-batches, or an error
-    reader = NuScenesReader(data, version)
+    reader = open_dataset(data, dataset_format, version or None)
+    if model_config.label_space != reader.label_space.name:
+        raise ConfigError(f"model config {model_config.name!r} labels the {model_config.label_space} classes and "
+                          f"{reader.location} is in the {reader.label_space.name} label space: give a config made "
+                          f"for it (--config efficientlpt-lite-kitti for SemanticKITTI)")
     keys = split_samples(reader, split)
     identity = {
         "data": str(Path(data).resolve()),
@@ -174,6 +189,8 @@ def resolve(
     }
     if init_from is not None:  # only then: runs from before the option keep their identity
         identity["init_from"] = init_from
+    if dataset_format == DatasetFormat.kitti:  # likewise: nuScenes runs keep the identity they had
+        identity["format"] = dataset_format
     reschedule = None
     if saved is not None:
         saved_identity = {**saved["identity"], "training": _training_identity(saved["identity"]["training"])}

@@ -15,7 +15,8 @@ from lptpipe.data.nuscenes import Scene
 from lptpipe.geometry.accumulate import MemberScan, merge_scans, triplet_members
 from lptpipe.geometry.projection import ProjectionParams, project_points
 from lptpipe.geometry.transforms import transform_points
-from lptpipe.inference.oracle import oracle_panoptic, oracle_rng
+from lptpipe.inference.oracle import oracle_image, oracle_rng
+from lptpipe.label_space import LabelSpace, nuscenes_label_space
 from lptpipe.panoptic_image import PanopticImage
 
 # Seed of the instance renumbering when no generator is given (the infer stage's default oracle seed).
@@ -29,10 +30,12 @@ def triplet_sample(
     num_scans: int = 3,
     rng: np.random.Generator | None = None,
     view: np.ndarray | None = None,
+    label_space: LabelSpace | None = None,
 ) -> tuple[np.ndarray, PanopticImage]:
     """(image (5, H, W) float32 [range, intensity, x, y, z], panoptic PanopticImage (H, W)) of keyframe t.
 
-    reader_scene: a Scene of lptpipe.data.nuscenes.NuScenesReader, with panoptic ground truth.
+    reader_scene: a Scene of a dataset (lptpipe/data/dataset.py), with ground truth in label_space (default
+    nuScenes').
     rng: renumbers the local instance ids (the oracle's rule); None draws them from oracle_rng(0, scene,
     keyframe), so the same triplet always gets the same ids.
     view: a 4x4 transform applied to the merged points before projection (training augmentation, e.g.
@@ -46,12 +49,13 @@ def triplet_sample(
         scan = keyframes[i]
         cloud = scan.load_points()
         members.append(MemberScan(cloud.points, cloud.valid, scan.sensor_to_ego, scan.ego_to_global))
-        labels.append(scan.load_panoptic())
+        labels.append(scan.load_ground_truth(cloud.num_points))
     triplet = merge_scans(members)
     xyz = triplet.xyz if view is None else transform_points(view, triplet.xyz)
     points = np.concatenate((xyz, triplet.intensity[:, None]), axis=1)
     projection = project_points(points, triplet.valid, project_params)
     if rng is None:
         rng = oracle_rng(DEFAULT_ORACLE_SEED, reader_scene.name, keyframe_index)
-    panoptic = oracle_panoptic(projection.pixel_point, np.concatenate(labels), rng)
+    space = label_space if label_space is not None else nuscenes_label_space()
+    panoptic = oracle_image(projection.pixel_point, np.concatenate(labels), rng, space)
     return projection.image, panoptic
