@@ -81,6 +81,17 @@ def test_ray_and_the_local_pool_write_the_same_bytes(two_nodes, mini_val_pool_ru
     assert stage_file_digests(work) == pool
 
 
+def test_a_kitti_sequence_on_ray_writes_the_local_bytes(two_nodes, kitti_root: Path, kitti_oracle_work: Path,
+                                                         tmp_path: Path) -> None:
+    work = tmp_path / "kitti-ray"
+    code, output = cli("run", "--data", kitti_root, "--split", "valid", "--work", work, "--backend", "oracle",
+                       "--executor", "ray", "--threads", 1, "--quiet")
+    assert code == 0, output
+    assert stage_file_digests(work) == stage_file_digests(kitti_oracle_work)
+    assert {e for scene in _placements(work).values() for e, _ in scene} == {"ray"}
+    assert not (work / ".lptpipe-index").exists()  # a KITTI root has no table index to share
+
+
 def test_workers_reserve_their_threads_and_no_more_start_than_the_cluster_holds() -> None:
     from lptpipe.pipeline.ray_executor import cluster_threads, worker_capacity
 
