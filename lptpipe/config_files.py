@@ -59,3 +59,39 @@ def split_scene_names(split: str) -> tuple[str, ...]:
     if split not in splits:
         raise ConfigError(f"unknown split {split!r}; the official splits are {', '.join(sorted(splits))}")
     return splits[split]
+
+
+STAGES_MANIFEST = "stages.toml"
+SENSORS_MANIFEST = "sensors.toml"
+
+
+def load_stage_defaults(path: str | Path | None = None, sensor: str | None = None) -> dict[str, dict[str, Any]]:
+    """The default parameters of every stage; `path` defaults to the installed manifests/stages.toml. With a
+    sensor (a dataset's: lptpipe.data.dataset.Dataset.sensor), its section of manifests/sensors.toml is laid over
+    them."""
+    path = Path(path) if path is not None else config_dir() / STAGES_MANIFEST
+    data = load_toml(path)
+    for section, values in data.items():
+        if not isinstance(values, dict):
+            raise ConfigError(f"{path}: top-level key {section!r} must be a [section] of stage parameters")
+    if sensor is not None:
+        for section, values in sensor_defaults(sensor).items():
+            unknown = sorted(set(values) - set(data.get(section, {})))
+            if section not in data or unknown:
+                raise ConfigError(f"{config_dir() / SENSORS_MANIFEST}: [{sensor}.{section}] sets "
+                                  f"{', '.join(unknown) or 'a section'} that {path} does not have")
+            data[section] = {**data[section], **values}
+    return data
+
+
+def sensor_defaults(sensor: str) -> dict[str, dict[str, Any]]:
+    """The stage sections manifests/sensors.toml gives a sensor; ConfigError naming the file for an unknown one."""
+    path = config_dir() / SENSORS_MANIFEST
+    sensors = load_toml(path)
+    if sensor not in sensors or not isinstance(sensors[sensor], dict):
+        raise ConfigError(f"{path}: no sensor [{sensor}]; it has {', '.join(sorted(sensors))}")
+    sections = sensors[sensor]
+    for section, values in sections.items():
+        if not isinstance(values, dict):
+            raise ConfigError(f"{path}: [{sensor}] key {section!r} must be a [{sensor}.stage] section")
+    return sections

@@ -9,14 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING
 
 import numpy as np
-
-from lptpipe.errors import ConfigError
-
-if TYPE_CHECKING:
-    from lptpipe.data.kitti import LabelMap
 
 # The stages' uint8 semantic columns and the class * 1000 + instance encoding in uint16 hold at most 65 classes.
 MAX_CLASSES = 65
@@ -67,31 +61,6 @@ def nuscenes_label_space() -> LabelSpace:
     return LabelSpace("nuscenes", load_taxonomy().challenge_names, len(THING_CLASSES))
 
 
-@lru_cache(maxsize=1)
-def semantic_kitti_label_space() -> LabelSpace:
-    """SemanticKITTI's 19 learning classes of the benchmark's label map: 8 things (1..8), 11 stuff (9..19)."""
-    from lptpipe.data.kitti import load_label_map
-
-    return label_space_of_label_map(load_label_map())
-
-
-def label_space_named(name: str) -> LabelSpace:
-    """A label space by the name a model config or a work dir records; ConfigError for another."""
-    spaces = {"nuscenes": nuscenes_label_space, "semantic-kitti": semantic_kitti_label_space}
-    if name not in spaces:
-        raise ConfigError(f"unknown label space {name!r}; known: {', '.join(spaces)}")
-    return spaces[name]()
-
-
-def label_space_of_label_map(label_map: LabelMap) -> LabelSpace:
-    """The label space of a SemanticKITTI label map; ConfigError unless its things are the first learning classes."""
-    things = tuple(label_map.thing_classes)
-    if things != tuple(range(1, len(things) + 1)):
-        raise ConfigError(f"{label_map.source}: the thing classes must be the first learning ids 1..{len(things)}, "
-                          f"got {list(things)}: the pipeline numbers things before stuff")
-    return LabelSpace("semantic-kitti", tuple(label_map.class_names), len(things))
-
-
 # Ground truth as the stages read it from either dataset: class << 16 | instance (uint32), SemanticKITTI's own
 # encoding, because its instance ids are 16 bits and need not fit the 1000s of the panoptic encoding.
 GROUND_TRUTH_SHIFT = 16
@@ -106,3 +75,12 @@ def split_ground_truth(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(class uint8, instance uint16) of ground_truth_labels' encoding."""
     labels = np.asarray(labels).astype(np.uint32)
     return (labels >> GROUND_TRUTH_SHIFT).astype(np.uint8), (labels & 0xFFFF).astype(np.uint16)
+
+
+def nuscenes_ground_truth(general_label: np.ndarray) -> np.ndarray:
+    """Panoptic nuScenes ground truth (general class * 1000 + instance) as the stages take it from any dataset:
+    (N,) uint32 challenge class << 16 | instance, instance 0 on stuff and ignored points."""
+    from lptpipe.taxonomy import LABEL_DIVISOR, load_taxonomy
+
+    challenge = load_taxonomy().general_label_to_challenge_label(general_label)
+    return ground_truth_labels(challenge // LABEL_DIVISOR, challenge % LABEL_DIVISOR)

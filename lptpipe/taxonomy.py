@@ -51,14 +51,6 @@ class Taxonomy:
         inst = np.where((sem == 0) | (sem >= self.min_stuff_challenge_id), 0, inst)
         return (sem * LABEL_DIVISOR + inst).astype(np.uint16)
 
-    def ground_truth(self, general_label: np.ndarray) -> np.ndarray:
-        """Panoptic ground-truth labels as the stages take them from any dataset: (N,) uint32 challenge class << 16 |
-        instance (lptpipe.label_space.ground_truth_labels), instance 0 on stuff and ignored points."""
-        from lptpipe.label_space import ground_truth_labels
-
-        challenge = self.general_label_to_challenge_label(general_label)
-        return ground_truth_labels(challenge // LABEL_DIVISOR, challenge % LABEL_DIVISOR)
-
 
 @lru_cache(maxsize=1)
 def load_taxonomy() -> Taxonomy:

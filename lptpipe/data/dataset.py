@@ -114,6 +114,18 @@ def check_scene_names(dataset: Dataset, scenes: list[str]) -> None:
         )
 
 
+def label_space_named(name: str) -> LabelSpace:
+    """A label space by the name a model config records (lptpipe.model.config.LABEL_SPACES); ConfigError for
+    another."""
+    from lptpipe.data.kitti import semantic_kitti_label_space
+    from lptpipe.label_space import nuscenes_label_space
+
+    spaces = {"nuscenes": nuscenes_label_space, "semantic-kitti": semantic_kitti_label_space}
+    if name not in spaces:
+        raise ConfigError(f"unknown label space {name!r}; known: {', '.join(spaces)}")
+    return spaces[name]()
+
+
 def sensor_of(format: str) -> str:
     """The sensor of a dataset format (its section of manifests/sensors.toml), without opening a dataset."""
     if DatasetFormat(format) == DatasetFormat.kitti:

@@ -31,6 +31,7 @@ from lptpipe.config_files import config_dir, load_toml
 from lptpipe.data.tables import ALLOW_SYMLINKS_OPTION, outside_link
 from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.geometry.transforms import invert_transform
+from lptpipe.label_space import LabelSpace
 
 log = logging.getLogger("lptpipe.data")
 
@@ -105,6 +106,15 @@ class LabelMap:
         ids = _id_array(learning, NUM_LEARNING_CLASSES - 1, "learning ids", "the classes of this label map")
         return self.raw_lut[ids]
 
+    def label_space(self) -> LabelSpace:
+        """The pipeline's label space of these classes; ConfigError unless the things are the first learning ids, as
+        the pipeline numbers things before stuff."""
+        if self.thing_classes != tuple(range(1, len(self.thing_classes) + 1)):
+            raise ConfigError(f"{self.source}: the thing classes must be the first learning ids "
+                              f"1..{len(self.thing_classes)}, got {list(self.thing_classes)}: the pipeline numbers "
+                              f"things before stuff")
+        return LabelSpace("semantic-kitti", tuple(self.class_names), len(self.thing_classes))
+
     def is_thing(self, learning: np.ndarray) -> np.ndarray:
         """True where a learning id is a thing class (one with instances)."""
         ids = _id_array(learning, NUM_LEARNING_CLASSES - 1, "learning ids", "the classes of this label map")
@@ -135,6 +145,11 @@ def load_label_map(path: str | Path | None = None) -> LabelMap:
         return _default_label_map()
     path = Path(path)
     return _parse_label_map(_read_label_map_file(path), path)
+
+
+def semantic_kitti_label_space() -> LabelSpace:
+    """SemanticKITTI's 19 learning classes of the benchmark's label map: 8 things (1..8), 11 stuff (9..19)."""
+    return _default_label_map().label_space()
 
 
 @lru_cache(maxsize=1)

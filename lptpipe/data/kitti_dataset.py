@@ -27,7 +27,7 @@ from lptpipe.data.kitti import KittiReader, KittiScan, KittiSequence, LabelMap, 
 from lptpipe.data.kitti import scan_point_count as kitti_point_count
 from lptpipe.data.nuscenes import PointCloud, Scene
 from lptpipe.errors import DatasetError
-from lptpipe.label_space import LabelSpace, ground_truth_labels, label_space_of_label_map
+from lptpipe.label_space import LabelSpace, ground_truth_labels
 
 # KITTI LiDAR (x ahead, y left) -> the stages' sensor frame (x right, y ahead): x' = -y, y' = x.
 KITTI_TO_SENSOR = np.array([[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
@@ -115,7 +115,7 @@ class KittiDataset:
                  allow_symlinks_outside: bool = False) -> None:
         self.reader = KittiReader(root, label_map=label_map, allow_symlinks_outside=allow_symlinks_outside)
         self.label_map = self.reader.label_map
-        self._label_space = label_space_of_label_map(self.label_map)
+        self._label_space = self.label_map.label_space()
         self._sequences: dict[str, KittiSequence] = {}
 
     @property

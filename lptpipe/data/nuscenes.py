@@ -31,8 +31,7 @@ from lptpipe.data.npz import MissingKeyError, read_npz_array
 from lptpipe.data.tables import ALLOW_SYMLINKS_OPTION, Table, check_chains, outside_link
 from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.geometry.transforms import make_transform
-from lptpipe.label_space import LabelSpace, nuscenes_label_space
-from lptpipe.taxonomy import load_taxonomy
+from lptpipe.label_space import LabelSpace, nuscenes_ground_truth, nuscenes_label_space
 
 log = logging.getLogger("lptpipe.data")
 
@@ -109,7 +108,7 @@ class Scan:
     def load_ground_truth(self, num_points: int | None = None) -> np.ndarray:
         """The panoptic ground truth in the challenge classes, as the stages take it from any dataset: (N,) uint32
         class << 16 | instance (lptpipe.label_space.ground_truth_labels), instance 0 on stuff and ignored points."""
-        return load_taxonomy().ground_truth(self.load_panoptic(num_points))
+        return nuscenes_ground_truth(self.load_panoptic(num_points))
 
     def load_lidarseg(self, num_points: int | None = None) -> np.ndarray:
         if self.lidarseg_path is None:

@@ -17,9 +17,14 @@ from collections.abc import Sequence
 import numpy as np
 
 from lptpipe.inference.backend import TripletInput
-from lptpipe.label_space import GROUND_TRUTH_SHIFT, LabelSpace, nuscenes_label_space, split_ground_truth
+from lptpipe.label_space import (
+    GROUND_TRUTH_SHIFT,
+    LabelSpace,
+    nuscenes_ground_truth,
+    nuscenes_label_space,
+    split_ground_truth,
+)
 from lptpipe.panoptic_image import PanopticImage
-from lptpipe.taxonomy import load_taxonomy
 
 
 def oracle_rng(seed: int, scene: str, triplet: int) -> np.random.Generator:
@@ -29,7 +34,7 @@ def oracle_rng(seed: int, scene: str, triplet: int) -> np.random.Generator:
 
 def oracle_panoptic(pixel_point: np.ndarray, gt_general: np.ndarray, rng: np.random.Generator) -> PanopticImage:
     """oracle_image of nuScenes panoptic ground truth (gt_general: (P,) uint16 general class * 1000 + instance)."""
-    return oracle_image(pixel_point, load_taxonomy().ground_truth(gt_general), rng, nuscenes_label_space())
+    return oracle_image(pixel_point, nuscenes_ground_truth(gt_general), rng, nuscenes_label_space())
 
 
 def oracle_image(pixel_point: np.ndarray, ground_truth: np.ndarray, rng: np.random.Generator,

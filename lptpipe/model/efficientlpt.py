@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from lptpipe.label_space import label_space_named
+from lptpipe.data.dataset import label_space_named
 from lptpipe.model.anchor_utils import AnchorGenerator
 from lptpipe.model.box_coder import BoxCoder
 from lptpipe.model.config import ModelConfig

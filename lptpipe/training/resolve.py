@@ -17,11 +17,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lptpipe.config_files import load_stage_defaults
 from lptpipe.data.dataset import DatasetFormat, detect_format, open_dataset, sensor_of
 from lptpipe.errors import ConfigError
 from lptpipe.geometry.accumulate import check_num_scans
 from lptpipe.overrides import apply_overrides
-from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.training.config import TrainingConfig, load_training_config
 from lptpipe.training.distributed import DEFAULT_TIMEOUT_S, World, rank_device
 from lptpipe.training.loop import TrainingSetup, find_backbone, resolve_device

@@ -19,7 +19,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "lptpipe.errors", "lptpipe.paths", "lptpipe.atomic", "lptpipe.locks", "lptpipe.timestamps",
         "lptpipe.overrides", "lptpipe.config_files", "lptpipe.device",
     ),
-    ("lptpipe.geometry", "lptpipe.data", "lptpipe.taxonomy", "lptpipe.panoptic_image"),
+    ("lptpipe.geometry", "lptpipe.data", "lptpipe.taxonomy", "lptpipe.label_space", "lptpipe.panoptic_image"),
     ("lptpipe.model", "lptpipe.tracking", "lptpipe.evaluation", "lptpipe.submission", "lptpipe.render"),
     ("lptpipe.inference",),
     ("lptpipe.training",),

@@ -7,16 +7,10 @@ import numpy as np
 import pytest
 
 from lptpipe.data.dataset import DatasetFormat, detect_format, open_dataset, select_scenes, sensor_of
-from lptpipe.data.kitti import read_labels, read_points
+from lptpipe.data.kitti import read_labels, read_points, semantic_kitti_label_space
 from lptpipe.data.kitti_dataset import KITTI_TO_SENSOR, KittiDataset
 from lptpipe.errors import ConfigError, DatasetError
-from lptpipe.label_space import (
-    LabelSpace,
-    ground_truth_labels,
-    nuscenes_label_space,
-    semantic_kitti_label_space,
-    split_ground_truth,
-)
+from lptpipe.label_space import LabelSpace, ground_truth_labels, nuscenes_label_space, split_ground_truth
 from lptpipe.panoptic_image import PanopticImage, panoptic_ids
 from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.taxonomy import load_taxonomy

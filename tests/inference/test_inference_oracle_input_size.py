@@ -13,9 +13,9 @@ from lptpipe.geometry.projection import ProjectionParams, project_points
 from lptpipe.inference.backend import TripletInput
 from lptpipe.inference.oracle import OracleBackend, oracle_panoptic, oracle_rng
 from lptpipe.inference.params import InferParams
+from lptpipe.label_space import nuscenes_ground_truth
 from lptpipe.panoptic_image import compact_instances
 from lptpipe.pipeline.params import load_stage_defaults
-from lptpipe.taxonomy import load_taxonomy
 
 PARAMS = ProjectionParams.from_mapping(load_stage_defaults()["project"])
 NATIVE = (PARAMS.height, PARAMS.width)
@@ -32,7 +32,7 @@ def test_a_block_keeps_the_labelled_pixel_nearest_its_centre_and_what_vanishes_i
     pixel_point = np.array([[0, -1, 2, 3], [-1, 1, -1, -1]], dtype=np.int32)
     assert oracle_panoptic(pixel_point, gt, oracle_rng(0, "s", 0)).num_instances == 2
     backend = OracleBackend(seed=0, input_size=(1, 2))
-    ground_truth = load_taxonomy().ground_truth(gt)
+    ground_truth = nuscenes_ground_truth(gt)
     (out,) = backend.infer([TripletInput("s", 0, np.zeros((5, 2, 4), np.float32), pixel_point, ground_truth)])
     out.validate()
     np.testing.assert_array_equal(out.semantic, [[4, 0, 11, 11], [0, 4, 0, 0]])

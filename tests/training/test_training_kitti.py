@@ -12,7 +12,7 @@ from conftest import cli
 from safetensors.torch import load_file
 from test_training_run import FAST, TINY, write_toml
 
-from lptpipe.label_space import semantic_kitti_label_space
+from lptpipe.data.kitti import semantic_kitti_label_space
 from lptpipe.model.checkpoint import read_checkpoint_config
 from lptpipe.model.config import ModelConfig, load_model_config
 
