@@ -5,7 +5,7 @@ from __future__ import annotations
 import enum
 import os
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -18,7 +18,9 @@ from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 if TYPE_CHECKING:
     import numpy as np
 
-    from lptpipe.data.nuscenes import NuScenesReader, Scan
+    from lptpipe.data.dataset import Dataset
+    from lptpipe.data.nuscenes import Scan
+    from lptpipe.label_space import LabelSpace
     from lptpipe.render.frames import FrameData
 
 PANEL_PIXELS = 576  # side of one bird's-eye panel; three side by side fit a 1920-pixel screen
@@ -73,7 +75,8 @@ def render(
     compare: Annotated[
         Compare | None,
         typer.Option("--compare", help="gt: ground truth, prediction and errors side by side; none: the "
-                     "prediction only. Default: gt where the dataset has panoptic labels."),
+                     "prediction only. Default: gt for each scene with ground truth (nuScenes' panoptic labels, "
+                     "SemanticKITTI's label files)."),
     ] = None,
     video: Annotated[
         Video | None,
@@ -82,8 +85,10 @@ def render(
                      "gif otherwise."),
     ] = None,
     fps: Annotated[
-        float, typer.Option("--fps", min=0.1, max=60.0, help="Frames per second of the video (keyframes: 2 Hz).")
-    ] = 2.0,
+        float | None,
+        typer.Option("--fps", min=0.1, max=60.0, help="Frames per second of the video. Default: the dataset's "
+                     "keyframe rate, 2 for nuScenes, 10 for SemanticKITTI (every scan)."),
+    ] = None,
     view: Annotated[
         View, typer.Option("--view", help="bev: bird's-eye frames of the labels; range: per triplet the "
                            "network's 5 input channels and its panoptic output (from the project and infer outputs).")
@@ -108,9 +113,9 @@ def render(
     """
     from dataclasses import replace
 
-    from lptpipe.data.nuscenes import check_scene_names
+    from lptpipe.data.dataset import select_scenes
     from lptpipe.pipeline.run_config import load_settings
-    from lptpipe.render.video import check_video_support, mp4_supported
+    from lptpipe.render.video import check_video_support, keyframe_rate, mp4_supported
     from lptpipe.workdir import IncompleteRunError, describe_unfinished, unfinished_scenes
 
     if bool(scene) == bool(split):
@@ -133,7 +138,7 @@ def render(
                        f"rendering those", err=True)
     else:
         scenes = list(dict.fromkeys(scene or []))
-    check_scene_names(reader, scenes)
+    scenes = select_scenes(reader, scenes)
     not_run = [s for s in scenes if s not in settings.scenes]
     if not_run:
         raise ConfigError(f"{work}: scene(s) {', '.join(not_run)} were never run here (it holds "
@@ -141,11 +146,9 @@ def render(
     unfinished = unfinished_scenes(work, scenes, settings)
     if unfinished:
         raise IncompleteRunError(describe_unfinished(work, unfinished, f"the {len(scenes)} to render"))
-    if compare is None:
-        compare = Compare.gt if reader.has_panoptic else Compare.none
-    elif compare is Compare.gt and not reader.has_panoptic:
-        raise ConfigError(f"--compare gt: {reader.dataroot / reader.version} has no panoptic ground truth "
-                          f"(panoptic.json); pass --compare none")
+    with_gt = compared_scenes(reader, scenes, compare)
+    if fps is None:
+        fps = keyframe_rate(settings.dataset_format)
     if video is None:
         video = Video.mp4 if mp4_supported() else Video.gif
         if video is Video.gif:
@@ -167,10 +170,10 @@ def render(
     with bar:
         for name in scenes:
             if view is View.bev:
-                images = bev_frames(work, reader, name, selected[name], range_m, compare is Compare.gt, out)
+                images = bev_frames(work, reader, name, selected[name], range_m, with_gt[name], out)
                 stem = name
             else:
-                images = range_frames(work, name, selected[name], out)
+                images = range_frames(work, name, selected[name], out, reader.label_space)
                 stem = f"{name}-range"
             images = _counted(images, bar)
             if video is Video.none:
@@ -184,6 +187,23 @@ def render(
                 videos.append(path)
     shown = f"; videos: {', '.join(str(v) for v in videos)}" if videos else ""
     typer.echo(f"rendered {total} frame(s) of {len(scenes)} scene(s) into {out}{shown}")
+
+
+def compared_scenes(reader: Dataset, scenes: Sequence[str], compare: Compare | None) -> dict[str, bool]:
+    """Per scene, whether its frames are drawn against the ground truth: with --compare gt every scene, refused
+    (ConfigError) where one has none; with none, no scene; by default, those that have it."""
+    has = {name: reader.has_ground_truth(name) for name in scenes}
+    if compare is None:
+        return has
+    missing = [name for name in scenes if not has[name]]
+    if compare is Compare.gt and missing:
+        if reader.format == "kitti":
+            raise ConfigError(f"--compare gt: sequence{'s' if len(missing) > 1 else ''} {', '.join(missing)} of "
+                              f"{reader.location} {'have' if len(missing) > 1 else 'has'} no labels (a test "
+                              f"sequence); pass --compare none")
+        raise ConfigError(f"--compare gt: {reader.location} has no panoptic ground truth (panoptic.json); pass "
+                          f"--compare none")
+    return {name: compare is Compare.gt for name in scenes}
 
 
 def _counted(images: Iterator[np.ndarray], bar) -> Iterator[np.ndarray]:
@@ -213,21 +233,47 @@ def write_png(path: Path, image: np.ndarray) -> None:
     atomic_write(path, lambda tmp: Image.fromarray(image, "RGB").save(tmp, format="PNG", compress_level=1))
 
 
-def load_frame(scan: Scan, labels: np.ndarray, with_gt: bool) -> FrameData:
-    """A keyframe's usable points in the ego frame, with the prediction's labels and the ground truth's."""
+def _read_frame(scan: Scan, labels: np.ndarray, with_gt: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A keyframe's usable points in the ego frame, their predicted labels and their ground truth as the dataset
+    gives it (class << 16 | instance) or None."""
     from lptpipe.render.bev import ego_points
-    from lptpipe.render.frames import FrameData
-    from lptpipe.taxonomy import load_taxonomy
 
     cloud = scan.load_points()
     keep = cloud.valid
-    gt = None
-    if with_gt:
-        gt = load_taxonomy().general_label_to_challenge_label(scan.load_panoptic(cloud.num_points))[keep]
-    return FrameData(ego_points(cloud.points[keep], scan.sensor_to_ego), labels[keep], gt)
+    truth = scan.load_ground_truth(cloud.num_points)[keep] if with_gt else None
+    return ego_points(cloud.points[keep], scan.sensor_to_ego), labels[keep], truth
 
 
-def bev_frames(work: Path, reader: NuScenesReader, scene: str, selected: Sequence[int], range_m: float,
+def load_frame(scan: Scan, labels: np.ndarray, with_gt: bool) -> FrameData:
+    """A keyframe's usable points in the ego frame, with the prediction's labels and the ground truth's (class *
+    1000 + instance; ValueError where an instance id is over 999: load_frames renumbers a scene's)."""
+    from lptpipe.render.frames import FrameData
+    from lptpipe.render.labels import panoptic_ground_truth
+
+    xyz, pred, truth = _read_frame(scan, labels, with_gt)
+    return FrameData(xyz, pred, None if truth is None else panoptic_ground_truth(truth))
+
+
+def load_frames(keyframes: Sequence[Scan], labels: Iterable[np.ndarray], with_gt: bool, label_space: LabelSpace,
+                where: Path) -> list[FrameData]:
+    """Every keyframe of a scene as load_frame reads it, the ground-truth instance ids renumbered where the scene
+    holds ids over 999 (lptpipe.render.labels.InstanceFold); DatasetError naming `where` where it holds more than
+    999 instances of a class."""
+    from lptpipe.errors import DatasetError
+    from lptpipe.render.frames import FrameData
+    from lptpipe.render.labels import InstanceFold
+
+    parts = [_read_frame(scan, frame_labels, with_gt) for scan, frame_labels in zip(keyframes, labels, strict=True)]
+    if not with_gt:
+        return [FrameData(xyz, pred, None) for xyz, pred, _ in parts]
+    try:
+        fold = InstanceFold.of_scene((truth for _, _, truth in parts), label_space.class_names)
+    except ValueError as e:
+        raise DatasetError(where, str(e)) from None
+    return [FrameData(xyz, pred, fold.panoptic(truth)) for xyz, pred, truth in parts]
+
+
+def bev_frames(work: Path, reader: Dataset, scene: str, selected: Sequence[int], range_m: float,
                compare: bool, out: Path) -> Iterator[np.ndarray]:
     """The scene's selected frames, each written as <out>/<scene>/<frame>.png as it is drawn."""
     from lptpipe.render.bev import BevGrid
@@ -237,9 +283,9 @@ def bev_frames(work: Path, reader: NuScenesReader, scene: str, selected: Sequenc
     keyframes = reader.scene(scene).keyframes
     # Every frame is read, not only those drawn: the colours hold for the whole scene, and an identity switch is
     # a change since the frames before.
-    data = [load_frame(scan, labels, compare)
-            for scan, (_, labels) in zip(keyframes, iter_scene_labels(work, reader, scene), strict=True)]
-    plan = prepare_scene(scene, data, BevGrid(range_m, PANEL_PIXELS), compare)
+    labels = (frame_labels for _, frame_labels in iter_scene_labels(work, reader, scene))
+    data = load_frames(keyframes, labels, compare, reader.label_space, reader.location / scene)
+    plan = prepare_scene(scene, data, BevGrid(range_m, PANEL_PIXELS), compare, reader.label_space)
     folder = out / scene
     folder.mkdir(exist_ok=True)
     for i in selected:
@@ -266,8 +312,10 @@ def check_range_inputs(work: Path, scene: str, keyframes: int) -> None:
                 raise ConfigError(f"{path}: {src.num_row_groups} triplets for a scene of {keyframes} keyframes")
 
 
-def range_frames(work: Path, scene: str, selected: Sequence[int], out: Path) -> Iterator[np.ndarray]:
-    """Range images of the selected triplets, each written as <out>/<scene>/range-<frame>.png as it is drawn."""
+def range_frames(work: Path, scene: str, selected: Sequence[int], out: Path, label_space: LabelSpace | None = None
+                 ) -> Iterator[np.ndarray]:
+    """Range images of the selected triplets, each written as <out>/<scene>/range-<frame>.png as it is drawn; the
+    panoptic output in the classes of the label space (None: nuScenes')."""
     from lptpipe.geometry.projection import range_image
     from lptpipe.pipeline.parquet_io import RowGroupReader, column_numpy
     from lptpipe.render.range_view import range_view_image
@@ -289,6 +337,6 @@ def range_frames(work: Path, scene: str, selected: Sequence[int], out: Path) -> 
             points, _ = project.points_of(acc.read_row_group(t))
             image = range_image(points, pixel_point, column_numpy(p, "range"))
             panoptic = infer.panoptic_from_columns(inf.read_row_group(t), height, width)
-            frame = range_view_image(image, panoptic, f"{scene}  triplet {t:03d}  ({height} x {width})")
+            frame = range_view_image(image, panoptic, f"{scene}  triplet {t:03d}  ({height} x {width})", label_space)
             write_png(folder / f"range-{t:03d}.png", frame)
             yield frame

@@ -13,8 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from lptpipe.label_space import LabelSpace, nuscenes_label_space
 from lptpipe.render.palette import BACKGROUND
-from lptpipe.taxonomy import LABEL_DIVISOR, STUFF_CLASSES
+from lptpipe.taxonomy import LABEL_DIVISOR
 
 # Height bands that keep the layers apart in draw_order: no point of a scan is 1000 m above another.
 _LAYER_STEP = 1e4
@@ -47,10 +48,12 @@ def ego_points(points: np.ndarray, sensor_to_ego: np.ndarray) -> np.ndarray:
     return (xyz @ sensor_to_ego[:3, :3].T + sensor_to_ego[:3, 3]).astype(np.float32)
 
 
-def draw_order(labels: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """(N,) float64 key, highest drawn on top: things over stuff over void, higher points over lower ones."""
+def draw_order(labels: np.ndarray, z: np.ndarray, label_space: LabelSpace | None = None) -> np.ndarray:
+    """(N,) float64 key, highest drawn on top: things over stuff over void, higher points over lower ones; the things
+    those of the label space (None: nuScenes')."""
+    last_thing = (label_space or nuscenes_label_space()).last_thing
     cls = np.asarray(labels).astype(np.int64) // LABEL_DIVISOR
-    layer = np.where(cls == 0, 0, np.where(cls < STUFF_CLASSES[0], 2, 1))
+    layer = np.where(cls == 0, 0, np.where(cls <= last_thing, 2, 1))
     return layer * _LAYER_STEP + np.clip(np.nan_to_num(np.asarray(z, dtype=np.float64)), -1e3, 1e3)
 
 
@@ -91,11 +94,11 @@ def rasterise(rows: np.ndarray, cols: np.ndarray, colours: np.ndarray, order: np
     return image
 
 
-def bev_image(xyz_ego: np.ndarray, colours: np.ndarray, labels: np.ndarray, grid: BevGrid, dot: int = 2
-              ) -> np.ndarray:
+def bev_image(xyz_ego: np.ndarray, colours: np.ndarray, labels: np.ndarray, grid: BevGrid, dot: int = 2,
+              label_space: LabelSpace | None = None) -> np.ndarray:
     """(S, S, 3) uint8 bird's-eye view of ego-frame points in their colours, drawn in draw_order of their labels."""
     rows, cols = grid.pixels(xyz_ego[:, :2])
-    return rasterise(rows, cols, colours, draw_order(labels, xyz_ego[:, 2]), grid.size, dot)
+    return rasterise(rows, cols, colours, draw_order(labels, xyz_ego[:, 2], label_space), grid.size, dot)
 
 
 def label_centroids(xy: np.ndarray, labels: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray,

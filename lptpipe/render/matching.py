@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lptpipe.label_space import LabelSpace
 from lptpipe.render.labels import label_classes, track_mask
 
 MATCH_IOU = 0.5
@@ -53,15 +54,16 @@ def _counts(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return unique.astype(np.int64), counts.astype(np.int64)
 
 
-def match_instances(pred: np.ndarray, gt: np.ndarray) -> InstanceMatches:
+def match_instances(pred: np.ndarray, gt: np.ndarray, label_space: LabelSpace | None = None) -> InstanceMatches:
     """The IoU > 0.5 matches between the predicted tracks and the ground-truth instances of one frame.
 
-    pred, gt: (N,) labels of the same points in the challenge format (gt re-encoded with challenge classes)."""
+    pred, gt: (N,) labels of the same points, class * 1000 + instance in the label space (None: nuScenes'
+    challenge classes)."""
     pred = np.asarray(pred).astype(np.int64)
     gt = np.asarray(gt).astype(np.int64)
     scored = label_classes(gt) != 0
-    in_pred = track_mask(pred) & scored
-    in_gt = track_mask(gt)
+    in_pred = track_mask(pred, label_space) & scored
+    in_gt = track_mask(gt, label_space)
     pred_ids, pred_area = _counts(pred[in_pred])
     gt_ids, gt_area = _counts(gt[in_gt])
     both = in_pred & in_gt
@@ -77,13 +79,13 @@ def match_instances(pred: np.ndarray, gt: np.ndarray) -> InstanceMatches:
     )
 
 
-def covered_instances(pred: np.ndarray, gt: np.ndarray) -> dict[int, int]:
+def covered_instances(pred: np.ndarray, gt: np.ndarray, label_space: LabelSpace | None = None) -> dict[int, int]:
     """For each predicted track, the ground-truth instance most of its points belong to, or 0 where most of them
     belong to none (stuff or a thing without an instance); ground-truth void is left out."""
     pred = np.asarray(pred).astype(np.int64)
     gt = np.asarray(gt).astype(np.int64)
-    keep = track_mask(pred) & (label_classes(gt) != 0)
-    target = np.where(track_mask(gt), gt, 0)[keep]
+    keep = track_mask(pred, label_space) & (label_classes(gt) != 0)
+    target = np.where(track_mask(gt, label_space), gt, 0)[keep]
     pairs, counts = _counts(pred[keep] * _KEY + target)
     pair_pred, pair_gt = pairs // _KEY, pairs % _KEY
     # Largest count last within each prediction (ties to the lower label), then the last row of each prediction.

@@ -1,16 +1,19 @@
-"""Colours: a fixed palette of the challenge classes, and one colour per track for a whole scene.
+"""Colours: a fixed palette of each dataset's classes, and one colour per track for a whole scene.
 
-Stuff is drawn in muted, dark colours and tracks in bright, saturated ones, so that the objects stand out of the
-ground they stand on. A track keeps its colour for the whole scene; tracks that come near each other in bird's-eye
-view get colours far apart (assign_track_colours).
+On nuScenes stuff is drawn in muted, dark colours and tracks in bright, saturated ones, so that the objects stand
+out of the ground they stand on; SemanticKITTI's classes keep the colours its own tools draw them in. A track
+keeps its colour for the whole scene; tracks that come near each other in bird's-eye view get colours far apart
+(assign_track_colours).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from functools import lru_cache
 
 import numpy as np
 
+from lptpipe.label_space import LabelSpace
 from lptpipe.taxonomy import LABEL_DIVISOR, NUM_CHALLENGE_CLASSES
 
 BACKGROUND = (14, 14, 18)
@@ -42,6 +45,45 @@ CLASS_COLOURS = np.array(
     dtype=np.uint8,
 )
 assert CLASS_COLOURS.shape == (NUM_CHALLENGE_CLASSES, 3)
+
+# SemanticKITTI's learning classes by name, in the colours of the benchmark's semantic-kitti.yaml (its color_map,
+# there BGR, here RGB, of each class's raw id: learning_map_inv); its black for unlabelled would vanish on the
+# background, so void is VOID as on nuScenes.
+KITTI_CLASS_COLOURS: dict[str, tuple[int, int, int]] = {
+    "car": (100, 150, 245),
+    "bicycle": (100, 230, 245),
+    "motorcycle": (30, 60, 150),
+    "truck": (80, 30, 180),
+    "other-vehicle": (0, 0, 255),
+    "person": (255, 30, 30),
+    "bicyclist": (255, 40, 200),
+    "motorcyclist": (150, 30, 90),
+    "road": (255, 0, 255),
+    "parking": (255, 150, 255),
+    "sidewalk": (75, 0, 75),
+    "other-ground": (175, 0, 75),
+    "building": (255, 200, 0),
+    "fence": (255, 120, 50),
+    "vegetation": (0, 175, 0),
+    "trunk": (135, 60, 0),
+    "terrain": (150, 240, 80),
+    "pole": (255, 240, 150),
+    "traffic-sign": (255, 0, 0),
+}
+# A class of a label map that names one SemanticKITTI does not (a label map of one's own): a neutral slate.
+OTHER_CLASS = (110, 110, 130)
+
+
+@lru_cache(maxsize=8)
+def class_colours(label_space: LabelSpace | None = None) -> np.ndarray:
+    """(num_classes, 3) uint8 colour by class id of a label space (None: nuScenes'): CLASS_COLOURS for nuScenes,
+    KITTI_CLASS_COLOURS by class name for SemanticKITTI's; class 0 is VOID. Read-only."""
+    if label_space is None or label_space.name == "nuscenes":
+        return CLASS_COLOURS
+    named = [KITTI_CLASS_COLOURS.get(name, OTHER_CLASS) for name in label_space.class_names[1:]]
+    colours = np.array([VOID, *named], dtype=np.uint8)
+    colours.flags.writeable = False
+    return colours
 
 # Bright colours of high mutual contrast (after Trubetskoy's 20 distinct colours, the dark ones left out: they
 # vanish on the background), in the order tracks without neighbours take them.

@@ -11,9 +11,10 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from lptpipe.geometry.projection import CHANNELS
+from lptpipe.label_space import LabelSpace
 from lptpipe.panoptic_image import PanopticImage
 from lptpipe.render.compose import TEXT, font
-from lptpipe.render.palette import BACKGROUND, CLASS_COLOURS, TRACK_PALETTE
+from lptpipe.render.palette import BACKGROUND, TRACK_PALETTE, class_colours
 
 # Anchors of matplotlib's viridis, enough for a smooth ramp.
 _RAMP = np.array([(68, 1, 84), (59, 82, 139), (33, 145, 140), (94, 201, 98), (253, 231, 37)], dtype=np.float64)
@@ -38,9 +39,12 @@ def channel_colours(channel: np.ndarray, filled: np.ndarray) -> np.ndarray:
     return out
 
 
-def panoptic_colours(panoptic: PanopticImage, filled: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8: stuff and void in their class colours, each instance of the triplet in a palette colour."""
-    out = CLASS_COLOURS[np.minimum(panoptic.semantic, len(CLASS_COLOURS) - 1)].copy()
+def panoptic_colours(panoptic: PanopticImage, filled: np.ndarray, label_space: LabelSpace | None = None
+                     ) -> np.ndarray:
+    """(H, W, 3) uint8: stuff and void in their class colours (of the label space, None: nuScenes'), each instance
+    of the triplet in a palette colour."""
+    colours = class_colours(label_space)
+    out = colours[np.minimum(panoptic.semantic, len(colours) - 1)].copy()
     instance = panoptic.instance.astype(np.int64)
     things = instance > 0
     out[things] = TRACK_PALETTE[(instance[things] - 1) % len(TRACK_PALETTE)]
@@ -48,14 +52,17 @@ def panoptic_colours(panoptic: PanopticImage, filled: np.ndarray) -> np.ndarray:
     return out
 
 
-def range_view_image(image: np.ndarray, panoptic: PanopticImage, title: str = "") -> np.ndarray:
-    """(H', W', 3) uint8: the (5, H, W) range image's channels and the panoptic output as labelled strips."""
+def range_view_image(image: np.ndarray, panoptic: PanopticImage, title: str = "",
+                     label_space: LabelSpace | None = None) -> np.ndarray:
+    """(H', W', 3) uint8: the (5, H, W) range image's channels and the panoptic output (classes of the label space,
+    None: nuScenes') as labelled strips."""
     channels, height, width = image.shape
     if channels != len(CHANNELS) or panoptic.semantic.shape != (height, width):
         raise ValueError(f"range image {image.shape} and panoptic output {panoptic.semantic.shape} do not fit")
     filled = image[0] >= 0
     strips = [(name, channel_colours(image[i], filled)) for i, name in enumerate(CHANNELS)]
-    strips.append((f"panoptic output ({panoptic.num_instances} instances)", panoptic_colours(panoptic, filled)))
+    strips.append((f"panoptic output ({panoptic.num_instances} instances)",
+                   panoptic_colours(panoptic, filled, label_space)))
     scale = max(1, -(-MIN_STRIP_HEIGHT // height))
     strip_height = height * scale + LABEL_HEIGHT
     total = LABEL_HEIGHT + len(strips) * strip_height

@@ -14,8 +14,15 @@ from lptpipe.atomic import atomic_write
 from lptpipe.errors import ConfigError
 
 VIDEO_KINDS = ("mp4", "gif", "none")
-KEYFRAME_HZ = 2.0
+# The rate of each dataset format's keyframes, a video's frames by default: nuScenes annotates 2 scans a second,
+# SemanticKITTI every scan of its 10 Hz LiDAR.
+KEYFRAME_HZ = {"nuscenes": 2.0, "kitti": 10.0}
 INSTALL_HINT = "pip install -e '.[video]'"
+
+
+def keyframe_rate(dataset_format: str) -> float:
+    """Keyframes a second of a dataset format (lptpipe.data.dataset.DatasetFormat)."""
+    return KEYFRAME_HZ[str(dataset_format)]
 
 
 def mp4_supported() -> bool:
