@@ -8,13 +8,16 @@ from typing import Annotated
 
 import typer
 
+from lptpipe.data.dataset import FORMAT_HELP, DatasetFormat
 from lptpipe.data.tables import ALLOW_SYMLINKS_HELP
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
-_RESULTS_HELP = "The results folder (holds panoptic/<split>/ and <split>/submission.json)."
-_DATA_HELP = "nuScenes dataset root; its tables say which keyframes are expected."
-_VERSION_HELP = "Dataset version: v1.0-trainval, v1.0-mini or v1.0-test."
-_SPLIT_HELP = "Official split of the submission: val, test, mini_val, ..."
+_RESULTS_HELP = ("The results folder (nuScenes: holds panoptic/<split>/ and <split>/submission.json; SemanticKITTI: "
+                 "sequences/NN/predictions/).")
+_DATA_HELP = "Dataset root, nuScenes or SemanticKITTI; it says which scans are expected."
+_VERSION_HELP = "nuScenes dataset version: v1.0-trainval, v1.0-mini or v1.0-test."
+_SPLIT_HELP = ("Official split of the submission: nuScenes val, test, mini_val, ... (default val); SemanticKITTI "
+               "test, valid (default valid).")
 _TASK_HELP = "tracking or segmentation: also check that submission.json names this task."
 
 
@@ -22,7 +25,8 @@ def validate_submission(
     results: Annotated[Path, typer.Argument(help=_RESULTS_HELP)],
     data: Annotated[Path, typer.Option("--data", help=_DATA_HELP)],
     version: Annotated[str, typer.Option("--version", help=_VERSION_HELP)] = "v1.0-trainval",
-    split: Annotated[str, typer.Option("--split", help=_SPLIT_HELP)] = "val",
+    dataset_format: Annotated[DatasetFormat | None, typer.Option("--format", help=FORMAT_HELP)] = None,
+    split: Annotated[str | None, typer.Option("--split", help=_SPLIT_HELP)] = None,
     task: Annotated[str | None, typer.Option("--task", help=_TASK_HELP)] = None,
     allow_symlinks_outside: Annotated[
         bool, typer.Option("--allow-symlinks-outside", help=ALLOW_SYMLINKS_HELP)
@@ -38,14 +42,34 @@ def validate_submission(
     void and stuff. Nothing else may be in panoptic/<split>/ (other splits' folders
     beside it are left alone), and <split>/submission.json must name the task and
     the sensors used. Exits 1 when anything is wrong.
+
+    For SemanticKITTI (a --data that holds sequences/, or --format kitti): every scan of the split's sequences must
+    have its sequences/NN/predictions/NNNNNN.label, 4 bytes a point, raw ids the label map writes, instance 0 on
+    stuff, one class per instance id within a sequence (lptpipe/submission/kitti.py).
     """
     from tqdm import tqdm
 
+    from lptpipe.data.dataset import detect_format
     from lptpipe.data.nuscenes import NuScenesReader
     from lptpipe.submission.report import render_problems
     from lptpipe.submission.validator import expected_keyframes
     from lptpipe.submission.validator import validate_submission as validate
 
+    if (dataset_format or detect_format(data)) == DatasetFormat.kitti:
+        from lptpipe.data.kitti_dataset import KittiDataset
+        from lptpipe.submission.kitti import validate_kitti_submission
+
+        split = split or "valid"
+        kitti = KittiDataset(data, allow_symlinks_outside=allow_symlinks_outside)
+        sequences = kitti.whole_split_scene_names(split)
+        problems = validate_kitti_submission(results, kitti.reader, sequences, kitti.label_map)
+        if problems:
+            typer.echo(render_problems(problems, results, split))
+            raise typer.Exit(code=1)
+        scans = sum(len(kitti.sequence(name)) for name in sequences)
+        typer.echo(f"submission valid: {scans} scans of {len(sequences)} sequence(s) ({split}, {results})")
+        return
+    split = split or "val"
     reader = NuScenesReader(data, version, allow_symlinks_outside=allow_symlinks_outside)
     bar = None
     if show_bars(progress, quiet):

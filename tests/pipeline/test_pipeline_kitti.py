@@ -94,12 +94,16 @@ def test_submit_writes_the_benchmark_layout_and_scores_as_the_work_dir(kitti_roo
     from_work = _metrics(kitti_oracle_work)
     from_results = json.loads(scored.read_text())
     assert {k: v for k, v in from_results.items() if k != "meta"} == {k: v for k, v in from_work.items() if k != "meta"}
+    code, output = cli("validate-submission", out, "--data", kitti_root, "--no-progress")
+    assert code == 0 and "submission valid: 40 scans of 1 sequence(s) (valid" in output, output
     # A damaged prediction is named, and nothing is scored.
     victim = out / "sequences" / "08" / "predictions" / "000007.label"
     victim.write_bytes(victim.read_bytes()[:-4])
     code, output = cli("eval", "--results", out, "--data", kitti_root, "--out", tmp_path / "no.json")
     assert code == 2 and "000007.label" in output, output
     assert not (tmp_path / "no.json").exists()
+    code, output = cli("validate-submission", out, "--data", kitti_root, "--no-progress")
+    assert code == 1 and "000007.label" in output, output
 
 
 def test_kitti_inputs_are_checked_before_anything_is_recorded(kitti_root, tmp_path):
