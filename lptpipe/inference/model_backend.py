@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 import lptpipe
+from lptpipe.data.dataset import label_space_named
 from lptpipe.device import parse_torch_device, usable_device
 from lptpipe.errors import ConfigError
 from lptpipe.inference.backend import TripletInput
@@ -139,8 +140,10 @@ def check_device(device: str, autocast: bool) -> torch.device:
     return usable_device(parse_device(device, autocast), f"infer.device {device!r}")
 
 
-def prediction_to_native(prediction: PanopticPrediction, image: np.ndarray) -> PanopticImage:
-    """The network's prediction (input size) as a PanopticImage at the native size of `image` (5, H, W)."""
+def prediction_to_native(prediction: PanopticPrediction, image: np.ndarray,
+                         label_space: LabelSpace | None = None) -> PanopticImage:
+    """The network's prediction (input size) as a PanopticImage at the native size of `image` (5, H, W), in the
+    network's label space (None: nuScenes')."""
     panoptic = panoptic_to_native(
         prediction.semantic.cpu().numpy(),
         prediction.instance.cpu().numpy(),
@@ -148,7 +151,7 @@ def prediction_to_native(prediction: PanopticPrediction, image: np.ndarray) -> P
         prediction.instance_score.float().cpu().numpy(),
         occupied=image[0] >= 0,
     )
-    panoptic.validate()
+    panoptic.validate(label_space)
     return panoptic
 
 
@@ -170,6 +173,7 @@ class ModelBackend:
         self.checkpoint = Path(checkpoint)
         self.autocast = bool(autocast)
         self.flip_test = bool(flip_test)  # also run the flipped scans (lptpipe.model.flip_inference)
+        self.label_space = label_space_named(model.config.label_space)
 
     @classmethod
     def from_checkpoint(
@@ -221,4 +225,5 @@ class ModelBackend:
         precision = torch.autocast("cuda", dtype=torch.bfloat16) if self.autocast else contextlib.nullcontext()
         with torch.inference_mode(), precision:
             predictions = model(images, ranges=ranges, flipped=flipped)
-        return [prediction_to_native(p, item.image) for p, item in zip(predictions, batch, strict=True)]
+        return [prediction_to_native(p, item.image, self.label_space)
+                for p, item in zip(predictions, batch, strict=True)]

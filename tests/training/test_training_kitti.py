@@ -90,3 +90,22 @@ def test_the_shipped_nuscenes_model_is_refused_on_kitti(kitti_root, kitti_model,
                        tmp_path / "w2", "--backend", "model", "--checkpoint", kitti_model)
     assert code == 2 and "semantic-kitti" in output, output
     assert not (tmp_path / "w").exists() and not (tmp_path / "w2").exists()
+
+
+def test_a_kitti_prediction_keeps_its_stuff_classes_9_and_10():
+    # Road (9) and parking (10) are stuff on SemanticKITTI and things on nuScenes: a network of KITTI's classes must
+    # hand them on without instances, and its backend must take them so.
+    import torch
+
+    from lptpipe.inference.model_backend import prediction_to_native
+    from lptpipe.model.efficientlpt import PanopticPrediction
+
+    semantic = torch.tensor([[9, 10], [1, 19]])
+    instance = torch.tensor([[0, 0], [1, 0]])
+    prediction = PanopticPrediction(semantic, instance, torch.tensor([1]), torch.tensor([0.9]))
+    image = np.full((5, 2, 2), 10.0, dtype=np.float32)
+    out = prediction_to_native(prediction, image, semantic_kitti_label_space())
+    np.testing.assert_array_equal(out.semantic, [[9, 10], [1, 19]])
+    np.testing.assert_array_equal(out.instance, [[0, 0], [1, 0]])
+    with pytest.raises(ValueError, match="thing-class pixel has no instance"):
+        prediction_to_native(prediction, image)  # read as nuScenes' classes, 9 and 10 would be things
