@@ -14,6 +14,7 @@ from lptpipe.paths import check_not_precious
 from lptpipe.pipeline.progress import PROGRESS_HELP, QUIET_HELP, show_bars
 
 if TYPE_CHECKING:
+    from lptpipe.data.dataset import Dataset
     from lptpipe.pipeline.run_config import RunSettings
 
 
@@ -63,13 +64,7 @@ def submit(
     from lptpipe.pipeline.run_config import load_settings
     from lptpipe.submission.layout import check_task, parse_meta_overrides, submission_meta
     from lptpipe.submission.report import render_problems
-    from lptpipe.workdir import (
-        IncompleteRunError,
-        describe_unfinished,
-        future_data_problem,
-        unfinished_scenes,
-        write_submission,
-    )
+    from lptpipe.workdir import write_submission
 
     errors, flags = [], {}
     for check in (lambda: check_task(task), lambda: flags.update(parse_meta_overrides(meta or []))):
@@ -92,22 +87,7 @@ def submit(
             raise ConfigError("--meta sets nuScenes' submission.json flags; a SemanticKITTI submission has none")
         submit_kitti(work, settings, split, out, allow_future_data)
         return
-    reader = settings.reader()
-    scenes = reader.whole_split_scene_names(split)
-    not_run = [s for s in scenes if s not in settings.scenes]
-    if not_run:
-        raise ConfigError(
-            f"{work}: {len(not_run)} scene(s) of {split} were never run here: {', '.join(not_run)}; "
-            f"run them with `lptpipe run --work {work} --split {split} ...`"
-        )
-    unfinished = unfinished_scenes(work, scenes, settings)
-    if unfinished:
-        raise IncompleteRunError(describe_unfinished(work, unfinished, split))
-    future = future_data_problem(work, scenes)
-    if future and not allow_future_data:
-        raise ConfigError(future + ", or pass --allow-future-data for offline use")
-    if future:
-        typer.echo(f"warning: {future}", err=True)
+    reader, scenes = submittable_scenes(work, settings, split, allow_future_data)
     keyframes = sum(len(reader.scene(name).keyframes) for name in scenes)
 
     def bar(labels: Iterator) -> tqdm:
@@ -130,26 +110,9 @@ def submit_kitti(work: Path, settings: RunSettings, split: str, out: Path, allow
     """`lptpipe submit` of a SemanticKITTI run: every sequence of the split, finished, written and validated."""
     from lptpipe.submission.kitti import install_kitti_submission
     from lptpipe.submission.report import render_problems
-    from lptpipe.workdir import (
-        IncompleteRunError,
-        describe_unfinished,
-        future_data_problem,
-        kitti_labels,
-        unfinished_scenes,
-    )
+    from lptpipe.workdir import kitti_labels
 
-    reader = settings.reader()
-    sequences = reader.whole_split_scene_names(split)
-    not_run = [s for s in sequences if s not in settings.scenes]
-    if not_run:
-        raise ConfigError(f"{work}: {len(not_run)} sequence(s) of {split} were never run here: {', '.join(not_run)}; "
-                          f"run them with `lptpipe run --work {work} --split {split} ...`")
-    unfinished = unfinished_scenes(work, sequences, settings)
-    if unfinished:
-        raise IncompleteRunError(describe_unfinished(work, unfinished, split))
-    future = future_data_problem(work, sequences)
-    if future and not allow_future_data:
-        raise ConfigError(future + ", or pass --allow-future-data for offline use")
+    reader, sequences = submittable_scenes(work, settings, split, allow_future_data)
     files, problems = install_kitti_submission(kitti_labels(work, reader), reader.reader, sequences, out,
                                                reader.label_map)
     if problems:
@@ -157,3 +120,28 @@ def submit_kitti(work: Path, settings: RunSettings, split: str, out: Path, allow
         typer.echo(f"nothing was written: {out} is as it was", err=True)
         raise typer.Exit(1)
     typer.echo(f"submission written and valid: {files} scans of {len(sequences)} sequence(s) in {out}")
+
+
+def submittable_scenes(work: Path, settings: RunSettings, split: str, allow_future_data: bool) -> tuple[Dataset,
+                                                                                                    list[str]]:
+    """(the run's dataset, every scene of the split), or the error that stops the submission: a scene never run
+    or not finished here, or labels that read later scans without --allow-future-data (a warning with it)."""
+    from lptpipe.workdir import IncompleteRunError, describe_unfinished, future_data_problem, unfinished_scenes
+
+    reader = settings.reader()
+    scenes = reader.whole_split_scene_names(split)
+    not_run = [s for s in scenes if s not in settings.scenes]
+    if not_run:
+        raise ConfigError(
+            f"{work}: {len(not_run)} scene(s) of {split} were never run here: {', '.join(not_run)}; "
+            f"run them with `lptpipe run --work {work} --split {split} ...`"
+        )
+    unfinished = unfinished_scenes(work, scenes, settings)
+    if unfinished:
+        raise IncompleteRunError(describe_unfinished(work, unfinished, split))
+    future = future_data_problem(work, scenes)
+    if future and not allow_future_data:
+        raise ConfigError(future + ", or pass --allow-future-data for offline use")
+    if future:
+        typer.echo(f"warning: {future}", err=True)
+    return reader, scenes
