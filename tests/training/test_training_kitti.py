@@ -57,18 +57,21 @@ def test_a_network_trained_on_kitti_runs_through_the_pipeline(kitti_root, kitti_
     assert weights["dense.semantic_head.logits.bias"].shape == (19,)  # a channel per class but void
     assert weights["roi_heads.box_heads.0.cls_score.bias"].shape == (9,)  # 8 things and the background
 
+    # On the test sequence 11 (5 scans, no labels): the model backend needs none.
     work = tmp_path / "work"
-    code, output = cli("run", "--data", kitti_root, "--scene", "08", "--work", work, "--backend", "model",
+    code, output = cli("run", "--data", kitti_root, "--scene", "11", "--work", work, "--backend", "model",
                        "--checkpoint", kitti_model, "--quiet")
     assert code == 0, output
     from lptpipe.data.kitti_dataset import KittiDataset
     from lptpipe.workdir import iter_scene_labels
 
     dataset = KittiDataset(kitti_root)
-    classes = np.concatenate([labels // 1000 for _, labels in iter_scene_labels(work, dataset, "08")])
+    frames = list(iter_scene_labels(work, dataset, "11"))
+    assert [token for token, _ in frames] == [f"11/{i:06d}" for i in range(5)]
+    classes = np.concatenate([labels // 1000 for _, labels in frames])
     assert classes.max() < semantic_kitti_label_space().num_classes
-    code, output = cli("eval", "--work", work, "--no-progress")
-    assert code == 0 and "LSTQ" in output, output
+    code, output = cli("status", "--work", work)
+    assert code == 0, output
 
 
 def test_a_config_of_the_other_label_space_is_refused(kitti_root, mini_root, tmp_path):
