@@ -121,8 +121,9 @@ def resolve(
         if saved is None:
             check_fresh_out(out)
         dataset_format = options.dataset_format
-        if dataset_format is None and options.data is not None:
+        if dataset_format is None and options.data is not None and Path(options.data).is_dir():
             dataset_format = detect_format(options.data).value
+        # A root that is not there is refused where the data is read, after the checks of the other options.
         needs_version = dataset_format != DatasetFormat.kitti
         missing = [name for name, v in (("--data", options.data), ("--version", options.version),
                                         ("--config", options.config)) if v is None and (needs_version or
@@ -132,7 +133,7 @@ def resolve(
         data, version, split = Path(options.data), options.version or "", options.split or "train"
         model_base = load_model_config(options.config)
         training_base = load_training_config(model_base.name)
-        sections = _pipeline_sections(sensor_of(dataset_format))
+        sections = _pipeline_sections(sensor_of(dataset_format or DatasetFormat.nuscenes))
         init_imagenet = options.init_imagenet
         init_from = None
         if options.init_from is not None:

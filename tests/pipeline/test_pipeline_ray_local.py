@@ -37,10 +37,20 @@ def _running_scene() -> bool:
     return any(title.startswith(b"ray::SceneActor.run") for title in _actor_titles().values())
 
 
+def _wait_for_no_actors(seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while _actor_titles() and time.monotonic() < deadline:
+        time.sleep(0.2)
+
+
 @pytest.mark.slow
 def test_ctrl_c_stops_ray_and_a_resume_on_a_ray_started_here_gives_the_pools_bytes(mini_root: Path, mini_val_pool_run,
                                                                                    tmp_path: Path) -> None:
     work = tmp_path / "work"
+    # The workers of another module's cluster may still be shutting down: taken for this run's, they would send
+    # the interrupt before this driver has started its Ray.
+    _wait_for_no_actors(60)
+    assert _actor_titles() == {}, "Ray workers of another run are still alive"
     driver = subprocess.Popen(
         [sys.executable, "-m", "lptpipe", "run", "--data", str(mini_root), "--version", "v1.0-mini", "--split", SPLIT,
          "--work", str(work), "--backend", "oracle", "--jobs", "2", "--executor", "ray", "--no-progress"],
@@ -58,9 +68,7 @@ def test_ctrl_c_stops_ray_and_a_resume_on_a_ray_started_here_gives_the_pools_byt
     assert driver.returncode == 130, output
     assert "interrupted" in output, output
     # The Ray it started is gone with its workers, and so is the storage marker; run.json says where it ran.
-    deadline = time.monotonic() + 30
-    while _actor_titles() and time.monotonic() < deadline:
-        time.sleep(0.2)
+    _wait_for_no_actors(30)
     assert _actor_titles() == {}
     assert not list(work.glob(".lptpipe-ray-check-*"))
     assert len(list(work.glob("scene-*/stitch.parquet"))) < 2  # the interrupt came before the end

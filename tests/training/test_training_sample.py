@@ -9,7 +9,8 @@ import pytest
 
 from lptpipe.geometry.accumulate import MemberScan, merge_scans
 from lptpipe.geometry.projection import ProjectionParams, project_points
-from lptpipe.inference.oracle import oracle_panoptic, oracle_rng
+from lptpipe.inference.oracle import oracle_image, oracle_rng
+from lptpipe.label_space import nuscenes_label_space
 from lptpipe.pipeline.params import load_stage_defaults
 from lptpipe.taxonomy import load_taxonomy
 from lptpipe.training.sample import triplet_sample
@@ -47,7 +48,8 @@ def test_triplet_sample_is_what_the_infer_stage_feeds_a_backend(mini_root: Path,
     for item in infer._triplets(_Context(resources, name, tmp_path), needs_gt=True):
         image, panoptic = triplet_sample(scene, item.triplet, params)
         np.testing.assert_array_equal(image, item.image)
-        oracle = oracle_panoptic(item.pixel_point, item.ground_truth, oracle_rng(0, name, item.triplet))
+        oracle = oracle_image(item.pixel_point, item.ground_truth, oracle_rng(0, name, item.triplet),
+                              nuscenes_label_space())
         np.testing.assert_array_equal(panoptic.semantic, oracle.semantic)
         np.testing.assert_array_equal(panoptic.instance, oracle.instance)
         np.testing.assert_array_equal(panoptic.instance_class, oracle.instance_class)
