@@ -3,6 +3,8 @@
 The stages carry labels as class * 1000 + instance (lptpipe.taxonomy.LABEL_DIVISOR) in the label space of the dataset
 they read: the 16 challenge classes of Panoptic nuScenes, or the 19 learning classes of SemanticKITTI. Both number
 their classes 0 (ignored), then the things, then the stuff, so a label space is its names and its count of things.
+nuScenes' is here (nuscenes_label_space); SemanticKITTI's comes with its label map (lptpipe.data.kitti.LabelMap.
+label_space, semantic_kitti_label_space), and lptpipe.data.dataset.label_space_named finds either by name.
 """
 
 from __future__ import annotations

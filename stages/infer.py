@@ -45,7 +45,9 @@ def make_backend(params: InferParams, resources: PipelineResources) -> Inference
         return OracleBackend(seed=params.seed, input_size=params.oracle_input_size, label_space=resources.label_space)
     from lptpipe.inference.model_backend import ModelBackend, check_label_space, resolve_checkpoint
 
-    if resources.dataset_format != DatasetFormat.nuscenes:  # nuScenes' networks are the only ones without the field
+    # `lptpipe run` checks every run's network against its dataset before it starts; here again for other label spaces
+    # than nuScenes', whose check would open the dataset only for this.
+    if resources.dataset_format != DatasetFormat.nuscenes:
         check_label_space(resources.checkpoint, resources.label_space, resources.reader.location)
     checkpoint = resolve_checkpoint(resources.checkpoint)
     stat = checkpoint.stat()
