@@ -40,7 +40,7 @@ from lptpipe.data.kitti import (
     LabelMap,
     scan_point_count,
 )
-from lptpipe.errors import DatasetError
+from lptpipe.errors import ConfigError, DatasetError
 from lptpipe.locks import FolderItselfLock
 from lptpipe.paths import check_folder_target
 from lptpipe.submission.layout import is_leftover_temporary, temporary_path
@@ -356,8 +356,14 @@ def install_kitti_submission(
     lock = FolderItselfLock(results_dir, "another `lptpipe submit`")
     lock.acquire()
     staging = results_dir / f"{_STAGING_PREFIX}{os.getpid()}"
+    installed = False
     try:
         for leftover in results_dir.glob(f"{_STAGING_PREFIX}*"):  # a submit that was killed: never installed
+            kept = sorted(leftover.glob("old-*"))
+            if kept:  # a move back that failed: the earlier predictions are there, and only there
+                raise ConfigError(f"{leftover}: holds the earlier predictions of {', '.join(p.name[4:] for p in kept)}"
+                                  f" that a failed submit could not move back; move each old-NN to "
+                                  f"{results_dir}/sequences/NN/{PREDICTIONS_DIR} (or delete it), then submit again")
             shutil.rmtree(leftover, ignore_errors=True)
         files = 0
         for name in sequences:
@@ -366,18 +372,37 @@ def install_kitti_submission(
         if problems:
             return files, [dataclasses.replace(p, path=results_dir / p.path.relative_to(staging))
                            if p.path.is_relative_to(staging) else p for p in problems]
-        for name in sequences:
-            target = predictions_dir(results_dir, name)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            old = staging / f"old-{name}"
-            if target.exists():
-                target.rename(old)
-            predictions_dir(staging, name).rename(target)
+        _move_in(staging, results_dir, sequences)
+        installed = True
         return files, []
     except OSError as e:
         if isinstance(e, WriteError) or is_write_refused(e):
             raise WriteError(results_dir, e) from e
         raise
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        # Not where a move back failed: the old-NN folders left in it are the earlier submission.
+        if installed or not list(staging.glob("old-*")):
+            shutil.rmtree(staging, ignore_errors=True)
         lock.release()
+
+
+def _move_in(staging: Path, results_dir: Path, sequences: Sequence[str]) -> None:
+    """Each sequence's predictions/ from staging into results_dir, the earlier one set aside in staging; where a move
+    fails, every one done is undone, so results_dir holds the earlier submission whole."""
+    aside: list[str] = []
+    moved: list[str] = []
+    try:
+        for name in sequences:
+            target = predictions_dir(results_dir, name)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            if target.exists():
+                target.rename(staging / f"old-{name}")
+                aside.append(name)
+            predictions_dir(staging, name).rename(target)
+            moved.append(name)
+    except BaseException:  # Ctrl-C too
+        for name in reversed(moved):
+            predictions_dir(results_dir, name).rename(predictions_dir(staging, name))
+        for name in aside:
+            (staging / f"old-{name}").rename(predictions_dir(results_dir, name))
+        raise

@@ -319,3 +319,44 @@ def test_every_problem_at_once_and_the_cap(submission, label_map):
     assert capped[-1].message == "and 2 more problems of this kind, not listed (3 in all)"
     with pytest.raises(ValueError, match="max_per_kind must be at least 1"):
         validate(out, reader, label_map, max_per_kind=0)
+
+
+# --------------------------------------------------------------------------------------------
+# Putting it in place
+
+
+def test_install_replaces_whole_sequences_or_leaves_the_earlier_submission(tmp_path, label_map, monkeypatch):
+    from lptpipe.submission.kitti import install_kitti_submission
+
+    reader = KittiReader(write_layout(tmp_path / "kitti"), label_map=label_map)
+    out = tmp_path / "out"
+    files, problems = install_kitti_submission(lambda name: ground_truth(reader, name, label_map), reader, SEQUENCES,
+                                               out, label_map)
+    assert (files, problems) == (2 * SCANS, [])
+    earlier = {p.relative_to(out): p.read_bytes() for p in out.rglob("*.label")}
+    assert len(earlier) == 2 * SCANS and sorted(p.name for p in out.iterdir()) == ["sequences"]
+
+    # Every scan labelled car 0 the second time; the move of the second sequence fails: both stay as they were.
+    def cars(name):
+        for scan in reader.sequence(name).scans:
+            yield scan.index, np.ones(scan.num_points, dtype=np.uint8), np.zeros(scan.num_points, dtype=np.uint32)
+
+    real_rename = Path.rename
+    faults = [predictions_dir(out, SEQUENCES[1])]  # once: the move back succeeds
+
+    def rename(self, target):
+        if faults and Path(target) == faults[0]:
+            faults.pop()
+            raise OSError(28, "No space left on device")
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", rename)
+    with pytest.raises(OSError, match="No space left"):
+        install_kitti_submission(cars, reader, SEQUENCES, out, label_map)
+    monkeypatch.undo()
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*.label")} == earlier
+    assert sorted(p.name for p in out.iterdir()) == ["sequences"]  # no staging folder left
+    # Without the fault the new predictions replace both sequences, and the earlier ones are gone with the staging.
+    files, problems = install_kitti_submission(cars, reader, SEQUENCES, out, label_map)
+    assert sorted(p.name for p in out.iterdir()) == ["sequences"]
+    assert problems == [] and all(read_prediction(p)[0].tolist() == [10] * POINTS for p in out.rglob("*.label"))
