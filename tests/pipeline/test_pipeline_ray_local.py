@@ -60,7 +60,7 @@ def test_ctrl_c_stops_ray_and_a_resume_on_a_ray_started_here_gives_the_pools_byt
         while not _running_scene():
             assert driver.poll() is None and time.monotonic() < deadline, "no scene started on Ray"
             time.sleep(0.05)
-        time.sleep(1.0)  # inside the scenes' stages
+        # At once: a scene of the 5-keyframe fixture runs in about a second, and after a pause both had finished.
         driver.send_signal(signal.SIGINT)
         output, _ = driver.communicate(timeout=60)
     finally:
