@@ -54,13 +54,15 @@ def test_ctrl_c_stops_ray_and_a_resume_on_a_ray_started_here_gives_the_pools_byt
     driver = subprocess.Popen(
         [sys.executable, "-m", "lptpipe", "run", "--data", str(mini_root), "--version", "v1.0-mini", "--split", SPLIT,
          "--work", str(work), "--backend", "oracle", "--jobs", "2", "--executor", "ray", "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        # As in a terminal: a suite started in the background by a shell ignores SIGINT, and so would the driver.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         while not _running_scene():
             assert driver.poll() is None and time.monotonic() < deadline, "no scene started on Ray"
             time.sleep(0.05)
-        # At once: a scene of the 5-keyframe fixture runs in about a second, and after a pause both had finished.
+        time.sleep(1.0)  # inside the scenes' stages
         driver.send_signal(signal.SIGINT)
         output, _ = driver.communicate(timeout=60)
     finally:
