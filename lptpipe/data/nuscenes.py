@@ -19,7 +19,7 @@ import logging
 import os
 import shutil
 import socket
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -29,7 +29,7 @@ import numpy as np
 from lptpipe.config_files import official_splits
 from lptpipe.data.npz import MissingKeyError, read_npz_array
 from lptpipe.data.tables import ALLOW_SYMLINKS_OPTION, Table, check_chains, outside_link
-from lptpipe.errors import ConfigError, DatasetError
+from lptpipe.errors import DatasetError
 from lptpipe.geometry.transforms import make_transform
 from lptpipe.label_space import LabelSpace, nuscenes_ground_truth, nuscenes_label_space
 
@@ -640,14 +640,3 @@ def share_index(dataroot: str | Path, version: str, cache_root: str | Path, *,
         _folder_into_place(folder, lambda tmp: shutil.copytree(mine, tmp))
     NuScenesReader(dataroot, version, allow_symlinks_outside=allow_symlinks_outside, cache_root=cache_root)
     return folder
-
-
-def check_scene_names(reader: NuScenesReader, scenes: Sequence[str]) -> None:
-    """ConfigError naming every scene the dataset lacks, and what it holds."""
-    unknown = [s for s in scenes if s not in set(reader.scene_names)]
-    if unknown:
-        raise ConfigError(
-            f"{reader.dataroot / reader.version}: no scene named {', '.join(map(repr, unknown))}; "
-            f"it holds {len(reader.scene_names)} scenes ({', '.join(reader.scene_names[:5])}"
-            f"{', ...' if len(reader.scene_names) > 5 else ''})"
-        )
